@@ -1,0 +1,1 @@
+"""The MAVLink bridge: the co-simulated vehicle as a MAVLink vehicle."""
