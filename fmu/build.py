@@ -31,7 +31,7 @@ C_DIR = Path(__file__).parent / "c"
 SOURCES = ("model.c", "fmi2Functions.c")
 HEADERS = ("config.h",)
 FMI_HEADERS = ("fmi2Functions.h", "fmi2FunctionTypes.h", "fmi2TypesPlatform.h")
-CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra",
+CFLAGS = ("-std=c99", "-O2", "-g", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra",
           "-Wno-unused-parameter")
 MODEL_IDENTIFIER = "Quadrotor"
 

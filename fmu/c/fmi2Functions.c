@@ -56,6 +56,7 @@ typedef struct {
     unsigned magic;
     unsigned size;
     char guid[48];
+    fmi2Type type;
     ModelData d;
     ModelMode mode;
     fmi2Boolean stop_time_defined;
@@ -178,7 +179,14 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     Instance *S;
     (void)fmuResourceLocation;
     (void)visible;
-    if (!functions || !functions->allocateMemory || !functions->freeMemory) return NULL;
+    if (!functions) return NULL;
+    if (!functions->allocateMemory || !functions->freeMemory) {
+        if (functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName ? instanceName : "",
+                              fmi2Error, "logStatusError",
+                              "fmi2Instantiate: allocateMemory and freeMemory are required");
+        return NULL;
+    }
     S = (Instance *)functions->allocateMemory(1, sizeof(Instance));
     if (!S) return NULL;
     memset(S, 0, sizeof *S);
@@ -413,6 +421,7 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     s->magic = MAGIC;
     s->size = (unsigned)sizeof(SavedState);
     strncpy(s->guid, QC_GUID, sizeof s->guid - 1);
+    s->type = S->type;
     s->d = S->d;
     s->mode = S->mode;
     s->stop_time_defined = S->stop_time_defined;
@@ -421,10 +430,45 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *FMUstate) {
     return fmi2OK;
 }
 
-static fmi2Status restore(Instance *S, const SavedState *s, const char *fn) {
+static int valid_mode(ModelMode m) {
+    switch (m) {
+    case ModelInstantiated: case ModelInitializationMode: case ModelEventMode:
+    case ModelContinuousTimeMode: case ModelStepComplete: case ModelTerminated: case ModelError:
+        return 1;
+    default:
+        return 0;
+    }
+}
+
+/* Check a saved state before it is used: its tag, and that its contents are a state that
+ * this FMU could have been in (parameters within their bounds, values finite). */
+static fmi2Status check_saved(Instance *S, const SavedState *s, const char *fn) {
+    int i;
     if (s->magic != MAGIC || s->size != sizeof(SavedState) ||
         strncmp(s->guid, QC_GUID, sizeof s->guid) != 0)
         return fail(S, "%s: the state is not one of this FMU's (wrong tag, size or GUID)", fn);
+    if (s->type != S->type)
+        return fail(S, "%s: the state is from a %s instance, this one is %s", fn,
+                    s->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation",
+                    S->type == fmi2ModelExchange ? "Model Exchange" : "Co-Simulation");
+    if (!valid_mode(s->mode) || (s->mode == ModelStepComplete && S->type != fmi2CoSimulation) ||
+        ((s->mode == ModelEventMode || s->mode == ModelContinuousTimeMode) &&
+         S->type != fmi2ModelExchange))
+        return fail(S, "%s: the state holds an invalid mode (%d)", fn, (int)s->mode);
+    if (!isfinite(s->d.t0) || !isfinite(s->d.time) || s->d.nsteps < 0)
+        return fail(S, "%s: the state holds an invalid time", fn);
+    for (i = 0; i < NR; i++) {
+        const VarInfo *v = &QC_REAL_INFO[i];
+        double x = s->d.r[i];
+        if (isnan(x) || (v->causality != QC_OUTPUT && v->causality != QC_LOCAL &&
+                         (!isfinite(x) || x < v->min || x > v->max)))
+            return fail(S, "%s: the state holds an invalid value %s = %g", fn, v->name, x);
+    }
+    return fmi2OK;
+}
+
+static fmi2Status restore(Instance *S, const SavedState *s, const char *fn) {
+    if (check_saved(S, s, fn) != fmi2OK) return fmi2Error;
     S->d = s->d;
     S->mode = s->mode;
     S->stop_time_defined = s->stop_time_defined;
@@ -476,10 +520,11 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         return fail(S, "fmi2DeSerializeFMUstate: %u bytes given, a state has %u",
                     (unsigned)size, (unsigned)sizeof(SavedState));
     memcpy(&tmp, serializedState, sizeof tmp);
-    if (tmp.magic != MAGIC || tmp.size != sizeof(SavedState) ||
-        strncmp(tmp.guid, QC_GUID, sizeof tmp.guid) != 0)
-        return fail(S, "fmi2DeSerializeFMUstate: the bytes are not a state of this FMU");
+    if (check_saved(S, &tmp, "fmi2DeSerializeFMUstate") != fmi2OK) return fmi2Error;
     s = (SavedState *)*FMUstate;
+    if (s && s->magic != MAGIC)
+        return fail(S, "fmi2DeSerializeFMUstate: the state to overwrite is not one of this "
+                       "FMU's");
     if (!s) {
         s = (SavedState *)S->cb.allocateMemory(1, sizeof(SavedState));
         if (!s) return fail(S, "fmi2DeSerializeFMUstate: out of memory");
@@ -635,7 +680,7 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     ModelContext ctx;
-    double hs, tol, n_real;
+    double hs, tol;
     long long n, i;
     ENTER("fmi2DoStep", ModelStepComplete)
     REQUIRE_TYPE("fmi2DoStep", fmi2CoSimulation)
@@ -651,11 +696,13 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
     if (fabs(t - S->d.time) > tol)
         return fail(S, "fmi2DoStep: currentCommunicationPoint = %.17g, expected %.17g", t,
                     S->d.time);
-    n_real = h / hs;
-    n = llround(n_real);
-    if (n < 1 || fabs((double)n * hs - h) > tol)
+    /* The step must end on the solver grid t0 + n * solver_step; checking the end point
+     * (not h alone) keeps small per-step mismatches from adding up. */
+    n = llround((t + h - S->d.t0) / hs) - S->d.nsteps;
+    if (n < 1 || fabs(S->d.t0 + (double)(S->d.nsteps + n) * hs - (t + h)) > tol)
         return fail(S, "fmi2DoStep: communicationStepSize = %.17g s is not a multiple of "
-                       "solver_step = %.17g s", h, hs);
+                       "solver_step = %.17g s (the step would end at %.17g s, off the grid "
+                       "t0 + n * solver_step)", h, hs, t + h);
     if (S->stop_time_defined && t + h > S->stop_time + tol)
         return fail(S, "fmi2DoStep: the step to %.17g s passes the stop time %.17g s", t + h,
                     S->stop_time);

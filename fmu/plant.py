@@ -1,0 +1,217 @@
+"""A thin, fast handle on the Quadrotor FMU in Co-Simulation, through fmpy.
+
+Names are resolved to value references once; values move as lists. The FMU's log
+messages are collected, so that a failed call raises :class:`PlantError` carrying the
+FMU's own explanation (which names the variable), instead of a bare status code.
+
+>>> with Plant(params={"z0": 1.0}) as plant:          # doctest: +SKIP
+...     plant.set_inputs([654.0] * 4)
+...     plant.step(1 / 14)
+...     z, = plant.get(["z"])
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import zipfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+from .build import build_fmu, cache_dir
+from .variables import BOOLEANS, REALS, value_references
+
+MOTOR_INPUTS = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd")
+_VRS = value_references()
+_REAL_NAMES = {v.name for v in REALS}
+_BOOL_NAMES = {v.name for v in BOOLEANS}
+
+
+class PlantError(RuntimeError):
+    """An FMI call on the plant failed; the message is the FMU's own."""
+
+    def __init__(self, function: str, messages: Sequence[str]):
+        self.function = function
+        self.messages = list(messages)
+        detail = "; ".join(self.messages) or "no message from the FMU"
+        super().__init__(f"{function} failed: {detail}")
+
+
+def unpacked(fmu: str | os.PathLike) -> Path:
+    """Extract an FMU once into the cache (keyed by file name), atomically."""
+    fmu = Path(fmu)
+    target = cache_dir() / "unpacked" / fmu.stem
+    if fmu.parent != cache_dir():  # not a hash-named cache file: key by content too
+        st = fmu.stat()
+        target = target.with_name(f"{fmu.stem}-{st.st_size}-{st.st_mtime_ns}")
+    if not (target / "modelDescription.xml").exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=".unpack-"))
+        with zipfile.ZipFile(fmu) as z:
+            z.extractall(tmp)
+        try:
+            os.replace(tmp, target)
+        except OSError:  # another process got there first
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def resolve(names: Iterable[str]) -> list[int]:
+    """Value references of Real variables, with an error that lists the valid names."""
+    out = []
+    for n in names:
+        if n not in _REAL_NAMES:
+            raise KeyError(f"the Quadrotor FMU has no Real variable {n!r}; "
+                           f"valid names: {', '.join(sorted(_REAL_NAMES))}")
+        out.append(_VRS[n])
+    return out
+
+
+class Plant:
+    """The Quadrotor FMU, instantiated for Co-Simulation and initialized.
+
+    Parameters
+    ----------
+    params : mapping, optional
+        Parameter (and input start) values by name, set before initialization.
+    fmu : path, optional
+        A ``Quadrotor.fmu``; by default the one :func:`build_fmu` returns.
+    instance_name : str
+        Name of the instance (it appears in the FMU's messages).
+    start_time : float
+        Time of the first communication point.
+    """
+
+    def __init__(self, params: Mapping[str, float] | None = None, *,
+                 fmu: str | os.PathLike | None = None, instance_name: str = "plant",
+                 start_time: float = 0.0):
+        from fmpy.fmi1 import FMICallException
+        from fmpy.fmi2 import (
+            FMU2Slave,
+            calloc,
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+            free,
+        )
+
+        self._FMICallException = FMICallException
+        self.messages: list[str] = []
+        path = Path(fmu) if fmu is not None else build_fmu()
+        unzipdir = unpacked(path)
+        from fmpy import read_model_description
+
+        md = read_model_description(str(unzipdir / "modelDescription.xml"))
+        self._slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipdir),
+                                modelIdentifier=md.coSimulation.modelIdentifier,
+                                instanceName=instance_name)
+
+        def logger(env, name, status, category, message):
+            self.messages.append(message.decode("utf-8", "replace"))
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(logger)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        self._callbacks = cb  # keep alive while the instance exists
+        self._motor_vrs = resolve(MOTOR_INPUTS)
+        self.time = start_time
+        self._alive = False
+        self._call("fmi2Instantiate", self._slave.instantiate, callbacks=cb)
+        self._alive = True
+        try:
+            self._call("fmi2SetupExperiment", self._slave.setupExperiment, startTime=start_time)
+            self._call("fmi2EnterInitializationMode", self._slave.enterInitializationMode)
+            if params:
+                self.set(params)
+            self._call("fmi2ExitInitializationMode", self._slave.exitInitializationMode)
+        except BaseException:
+            self.close()
+            raise
+
+    def _call(self, name, fn, *args, **kwargs):
+        n = len(self.messages)
+        try:
+            return fn(*args, **kwargs)
+        except self._FMICallException as e:
+            raise PlantError(name, self.messages[n:]) from e
+        except Exception as e:  # fmpy raises a plain Exception when instantiation fails
+            if name == "fmi2Instantiate":
+                raise PlantError(name, self.messages[n:]) from e
+            raise
+
+    def set(self, values: Mapping[str, float]) -> None:
+        """Set Real variables (parameters before initialization, inputs any time)."""
+        names = list(values)
+        self._call("fmi2SetReal", self._slave.setReal, resolve(names),
+                   [float(values[n]) for n in names])
+
+    def set_inputs(self, motors: Sequence[float]) -> None:
+        """Set the four motor speed commands w1_cmd..w4_cmd [rad/s]."""
+        self._call("fmi2SetReal", self._slave.setReal, self._motor_vrs, list(motors))
+
+    def get(self, names: Sequence[str]) -> list[float]:
+        """Current values of Real variables, by name."""
+        return self._call("fmi2GetReal", self._slave.getReal, resolve(names))
+
+    def get_vr(self, vrs: Sequence[int]) -> list[float]:
+        """Current values of Real variables, by value reference (resolve once)."""
+        return self._call("fmi2GetReal", self._slave.getReal, vrs)
+
+    def in_contact(self) -> bool:
+        return bool(self._call("fmi2GetBoolean", self._slave.getBoolean,
+                               [_VRS["in_contact"]])[0])
+
+    def step(self, h: float) -> None:
+        """Advance one communication step of h seconds (a multiple of solver_step)."""
+        self._call("fmi2DoStep", self._slave.doStep, currentCommunicationPoint=self.time,
+                   communicationStepSize=h)
+        self.time += h
+
+    def step_to(self, t_next: float) -> None:
+        """Advance to the communication point t_next (computed by the caller from an
+        integer step count, so that time does not drift)."""
+        self._call("fmi2DoStep", self._slave.doStep, currentCommunicationPoint=self.time,
+                   communicationStepSize=t_next - self.time)
+        self.time = t_next
+
+    def get_state(self):
+        return self._call("fmi2GetFMUstate", self._slave.getFMUstate)
+
+    def set_state(self, state, time: float) -> None:
+        self._call("fmi2SetFMUstate", self._slave.setFMUstate, state)
+        self.time = time
+
+    def free_state(self, state) -> None:
+        self._call("fmi2FreeFMUstate", self._slave.freeFMUstate, state)
+
+    def serialize(self, state) -> bytes:
+        return bytes(self._call("fmi2SerializeFMUstate", self._slave.serializeFMUstate, state))
+
+    def deserialize(self, data: bytes):
+        return self._call("fmi2DeSerializeFMUstate", self._slave.deSerializeFMUstate, data)
+
+    def close(self) -> None:
+        """Terminate (if possible) and free the instance; safe to call twice."""
+        if not self._alive:
+            return
+        self._alive = False
+        try:
+            self._slave.terminate()
+        except Exception:
+            pass
+        self._slave.freeInstance()
+
+    def __enter__(self) -> Plant:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

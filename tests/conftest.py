@@ -1,0 +1,28 @@
+"""Shared fixtures: the FMU is built once per test session (into a private cache)."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+# Tests build into their own cache folder unless the caller chose one.
+os.environ.setdefault("QUADCOSIM_CACHE_DIR",
+                      os.path.join(os.path.dirname(__file__), "..", "build", "test-cache"))
+
+from quadcosim.fmu import build_fmu  # noqa: E402
+from quadcosim.fmu.variables import REALS  # noqa: E402
+
+DEFAULTS = {v.name: v.start for v in REALS if v.causality == "parameter"}
+
+
+def hover_speed(params: dict | None = None) -> float:
+    """Motor speed at which the four thrusts carry the weight: w = sqrt(m g / (4 k)), (5)."""
+    p = {**DEFAULTS, **(params or {})}
+    return math.sqrt(p["m"] * p["g"] / (4.0 * p["k"]))
+
+
+@pytest.fixture(scope="session")
+def fmu_path():
+    return build_fmu()

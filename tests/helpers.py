@@ -1,0 +1,73 @@
+"""Independent expectations for the tests: the rotation convention written from its
+definition, J(eta) of (14) from it, and a runner for the FMU."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def Rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def Ry(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def Rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def rotation(psi, theta, phi):
+    """Body-to-inertial rotation of the documented convention, R = Rz(psi) Rx(-phi) Ry(-theta)."""
+    return Rz(psi) @ Rx(-phi) @ Ry(-theta)
+
+
+def W_matrix(eta):
+    """w_body = W(eta) eta_dot for R = Rz(psi) Rx(-phi) Ry(-theta): column k is
+    vee(R^T dR/deta_k). Differentiating the product factor by factor gives
+    psi: R^T e3; theta: -e2; phi: -Ry(-theta)^T e1."""
+    psi, theta, phi = eta
+    R = rotation(psi, theta, phi)
+    e1, e2, e3 = np.eye(3)
+    return np.column_stack([R.T @ e3, -e2, -(Ry(-theta).T @ e1)])
+
+
+def J_matrix(eta, inertia):
+    """J(eta) = W^T I W, the inertia of the rotational kinetic energy (2)."""
+    W = W_matrix(eta)
+    return W.T @ np.diag(inertia) @ W
+
+
+def coriolis_times_rate(eta, eta_dot, inertia, d=1e-5):
+    """C(eta, eta_dot) eta_dot = J_dot eta_dot - 1/2 d/deta (eta_dot^T J eta_dot), (10)-(12)."""
+    eta = np.asarray(eta, float)
+    eta_dot = np.asarray(eta_dot, float)
+    dJ = []
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = d
+        dJ.append((J_matrix(eta + e, inertia) - J_matrix(eta - e, inertia)) / (2 * d))
+    J_dot = sum(dJ[k] * eta_dot[k] for k in range(3))
+    grad = np.array([eta_dot @ dJ[k] @ eta_dot for k in range(3)])
+    return J_dot @ eta_dot - 0.5 * grad
+
+
+#: Motor positions in the body frame (figure 2): 2 front (+x), 4 rear, 1 at +y, 3 at -y.
+MOTOR_POSITIONS = np.array([[0, 1, 0], [1, 0, 0], [0, -1, 0], [-1, 0, 0]], float)
+#: Spin of each rotor about body z seen from above: 1, 3 clockwise (-1), 2, 4 counter-clockwise.
+MOTOR_SPIN = np.array([-1, 1, -1, 1], float)
+
+
+def motor_moments(w, l, k, b):
+    """Moments about the body axes from geometry: sum of r_i x (0, 0, k w_i^2), plus the
+    reaction couples b w_i^2 opposite to each rotor's spin."""
+    w = np.asarray(w, float)
+    M = np.zeros(3)
+    for i in range(4):
+        M += np.cross(l * MOTOR_POSITIONS[i], [0.0, 0.0, k * w[i] ** 2])
+        M += np.array([0.0, 0.0, -MOTOR_SPIN[i] * b * w[i] ** 2])
+    return M
