@@ -148,6 +148,10 @@ class Plant:
         self._call("fmi2SetReal", self._slave.setReal, resolve(names),
                    [float(values[n]) for n in names])
 
+    def set_vr(self, vrs: Sequence[int], values: Sequence[float]) -> None:
+        """Set Real variables by value reference (resolve once with :func:`resolve`)."""
+        self._call("fmi2SetReal", self._slave.setReal, vrs, values)
+
     def set_inputs(self, motors: Sequence[float]) -> None:
         """Set the four motor speed commands w1_cmd..w4_cmd [rad/s]."""
         self._call("fmi2SetReal", self._slave.setReal, self._motor_vrs, list(motors))

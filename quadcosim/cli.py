@@ -30,6 +30,77 @@ def _fmu_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load(path, args):
+    from quadcosim.cosim.scenario import ScenarioError, load
+
+    try:
+        return load(path, getattr(args, "set", None) or [],
+                    stop_time=getattr(args, "stop_time", None))
+    except ScenarioError as e:
+        for line in e.lines:
+            print(f"quadcosim: {line}", file=sys.stderr)
+        return None
+
+
+def _run(args: argparse.Namespace) -> int:
+    from quadcosim.cosim.run import run_scenario
+
+    scenario = _load(args.scenario, args)
+    if scenario is None:
+        return 2
+    out = args.out or f"results/{scenario.name}"
+    realtime = args.realtime
+    output = run_scenario(scenario, out, realtime=realtime,
+                          progress=False if args.no_progress else None,
+                          figures=not args.no_figures)
+    r, s = output.result, output.summary
+    print(f"{scenario.name}: {r.status} at t = {r.t_end:.3f} s ({r.steps} steps, "
+          f"{r.wall_time:.2f} s wall, real-time factor {r.realtime_factor:.1f}"
+          + (f", {r.deadline_misses} deadline misses" if realtime else "") + ")")
+    if r.status == "failed":
+        print(f"quadcosim: {r.reason}", file=sys.stderr)
+    settle = s["settle_time"]
+    print(f"  settle time {settle:.2f} s" if settle is not None else "  did not settle",
+          f"| final error {s['final_error']:.3g} m" if s["final_error"] is not None else "")
+    for f in output.files:
+        print(f"  wrote {f}")
+    return {"completed": 0, "failed": 1}.get(r.status, 130)
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from quadcosim.cosim.run import run_scenario
+    from quadcosim.cosim.verify import evaluate, format_table, write_junit
+
+    paths = []
+    for p in args.scenarios:
+        p = Path(p)
+        paths += sorted(p.glob("*.toml")) if p.is_dir() else [p]
+    scenarios, bad = [], False
+    for p in paths:
+        s = _load(p, args)
+        if s is None:
+            bad = True
+        else:
+            scenarios.append(s)
+    if bad:
+        return 2
+    checks, times = [], {}
+    for s in scenarios:
+        out = Path(args.out) / s.name if args.out else None
+        output = run_scenario(s, out, progress=False, figures=out is not None)
+        times[s.name] = output.result.wall_time
+        found = evaluate(s, output.summary)
+        checks += found
+        print(format_table(found) if found else f"----  {s.name}  (no [expect] criteria)")
+    if args.junit:
+        write_junit(args.junit, checks, times)
+    failed = sum(not c.passed for c in checks)
+    print(f"{len(checks) - failed} passed, {failed} failed")
+    return 1 if failed else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from quadcosim import __version__
 
@@ -49,6 +120,27 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_fmu_build)
     i = fsub.add_parser("info", help="list the FMU's variables")
     i.set_defaults(func=_fmu_info)
+
+    r = sub.add_parser("run", help="run a scenario: results.csv, summary.json, figures")
+    r.add_argument("scenario", help="a scenario file (TOML), e.g. scenarios/hover.toml")
+    r.add_argument("--out", metavar="DIR", help="output folder (default results/NAME)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set controller.a_z1=3 (repeatable)")
+    r.add_argument("--stop-time", type=float, metavar="S", help="override the stop time")
+    r.add_argument("--realtime", nargs="?", type=float, const=1.0, metavar="FACTOR",
+                   help="pace to wall-clock time (times FACTOR, default 1)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument("--no-figures", action="store_true", help="skip fig4.png and fig5.png")
+    r.set_defaults(func=_run)
+
+    v = sub.add_parser("verify", help="check scenarios' [expect] criteria (exit 1 on failure)")
+    v.add_argument("scenarios", nargs="+", metavar="SCENARIO",
+                   help="scenario files or folders of them")
+    v.add_argument("--junit", metavar="FILE", help="write a JUnit XML report")
+    v.add_argument("--out", metavar="DIR", help="also keep each run's files in DIR/NAME")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a key in every scenario (repeatable)")
+    v.set_defaults(func=_verify)
     return p
 
 

@@ -1,0 +1,329 @@
+"""The controller of section 3: nested saturations for roll and pitch, PD altitude and yaw,
+sampled at T with backward-difference derivatives, as a co-simulation unit.
+
+Equation numbers refer to the paper (shared as four-rotor-mini-rotorcraft.md). The hot
+path is plain scalar ``math``: one sample costs a few tens of microseconds.
+
+What the law is fed (section 4.2, tracking): position errors ``x - x_d``, ``y - y_d``,
+``z - z_d``, ``psi - psi_d`` and velocity errors ``(67)-derivative - reference velocity``;
+the reference acceleration is not fed forward. The horizontal errors are turned into the
+yaw frame (by -psi) before (61) and (66), which were derived at psi = 0, so that the laws
+keep their meaning at any heading; at psi = 0 this is the identity.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+
+#: The four control inputs of section 4.1, each manual or automatic.
+AXES = ("throttle", "yaw", "pitch", "roll")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains named as in the paper. ``M_theta[i]`` is M_theta(i+1), likewise ``M_phi``."""
+
+    a_z1: float
+    a_z2: float
+    a_psi1: float
+    a_psi2: float
+    M_theta: tuple[float, float, float, float] = (2.0, 1.0, 0.2, 0.1)
+    M_phi: tuple[float, float, float, float] = (2.0, 1.0, 0.2, 0.1)
+
+    def check(self) -> None:
+        """Raise ValueError unless M1 >= 2 M2 >= 4 M3 >= 8 M4 > 0, (42), (47), (54)."""
+        for name, M in (("theta", self.M_theta), ("phi", self.M_phi)):
+            if any(not (m > 0 and math.isfinite(m)) for m in M):
+                raise ValueError(f"M_{name}1..4 must be positive and finite, got {list(M)}")
+            for i, eq in ((0, "(42)"), (1, "(47)"), (2, "(54)")):
+                if M[i] < 2 * M[i + 1]:
+                    raise ValueError(
+                        f"M_{name}{i + 1} = {M[i]:g} must be >= 2 M_{name}{i + 2} = "
+                        f"{2 * M[i + 1]:g}, {eq}")
+        for name in ("a_z1", "a_z2", "a_psi1", "a_psi2"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be positive and finite, got {v}")
+
+
+@dataclass(frozen=True)
+class Model:
+    """What the controller knows of the vehicle (its model, not the plant's truth)."""
+
+    m: float = 0.52
+    Ixx: float = 6.228e-3
+    Iyy: float = 6.228e-3
+    Izz: float = 1.121e-2
+    l: float = 0.205
+    k: float = 2.98e-6
+    b: float = 1.14e-7
+    g: float = 9.81
+    w_min: float = 0.0
+    w_max: float = 1000.0
+
+
+def sat(s: float, M: float) -> float:
+    """The saturation sigma_i of figure 3: linear in [-M, M], constant outside."""
+    return M if s > M else (-M if s < -M else s)
+
+
+def wrap_angle(a: float) -> float:
+    """An angle difference in [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def nested_saturation(angle: float, rate: float, pos: float, vel: float, g: float,
+                      M: tuple[float, float, float, float], sign: float,
+                      out: list[float] | None = None) -> float:
+    """(61) for roll (sign = +1, pos = y) and (66) for pitch (sign = -1, pos = x).
+
+    With the chain of (39), (49), (56):
+    nu1 = a + a_dot, nu2 = 2 a + a_dot + s v/g, nu3 = 3 a + a_dot + 3 s v/g + s p/g,
+    and tau~ = -sigma1(a_dot + sigma2(nu1 + sigma3(nu2 + sigma4(nu3)))).
+    ``out``, if given, receives [nu1, nu2, nu3, s1, s2, s3, s4] (the saturation
+    arguments s_i, whose |s_i| > M_i means level i saturates).
+    """
+    v = sign * vel / g
+    p = sign * pos / g
+    nu1 = angle + rate  # (39)
+    nu2 = nu1 + angle + v  # (49)
+    nu3 = nu2 + 2.0 * v + angle + p  # (56)
+    s4 = nu3  # (59)
+    s3 = nu2 + sat(s4, M[3])  # (52)
+    s2 = nu1 + sat(s3, M[2])  # (45)
+    s1 = rate + sat(s2, M[1])  # (35)
+    if out is not None:
+        out[:] = (nu1, nu2, nu3, s1, s2, s3, s4)
+    return -sat(s1, M[0])
+
+
+def W_matrix(theta: float, phi: float) -> tuple[tuple[float, ...], ...]:
+    """w_body = W(eta) eta_dot for the plant's convention R = Rz(psi) Rx(-phi) Ry(-theta)
+    (columns psi, theta, phi); see docs/model.md."""
+    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+    return ((sth * cph, 0.0, -cth), (-sph, -1.0, 0.0), (cth * cph, 0.0, sth))
+
+
+def _matvec(A, v):
+    return tuple(A[i][0] * v[0] + A[i][1] * v[1] + A[i][2] * v[2] for i in range(3))
+
+
+def _matTvec(A, v):
+    return tuple(A[0][j] * v[0] + A[1][j] * v[1] + A[2][j] * v[2] for j in range(3))
+
+
+def J_matrix(theta: float, phi: float, model: Model):
+    """J(eta) = W^T I W of (2) and (14)."""
+    W = W_matrix(theta, phi)
+    I = (model.Ixx, model.Iyy, model.Izz)
+    return tuple(tuple(sum(W[k][i] * I[k] * W[k][j] for k in range(3)) for j in range(3))
+                 for i in range(3))
+
+
+def coriolis(theta: float, phi: float, eta_dot, model: Model):
+    """C(eta, eta_dot) eta_dot of (10)-(12). For T_rot = 1/2 w^T I w with w = W eta_dot the
+    Euler-Lagrange equations give C eta_dot = W^T (I W_dot eta_dot + w x I w)."""
+    psi_d, theta_d, phi_d = eta_dot
+    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+    w = _matvec(W_matrix(theta, phi), eta_dot)
+    # W_dot eta_dot = (dW/dtheta theta_dot + dW/dphi phi_dot) eta_dot
+    wd = (theta_d * (cth * cph * psi_d + sth * phi_d) - phi_d * sth * sph * psi_d,
+          -phi_d * cph * psi_d,
+          theta_d * (-sth * cph * psi_d + cth * phi_d) - phi_d * cth * sph * psi_d)
+    I = (model.Ixx, model.Iyy, model.Izz)
+    Iw = (I[0] * w[0], I[1] * w[1], I[2] * w[2])
+    gyro = (w[1] * Iw[2] - w[2] * Iw[1], w[2] * Iw[0] - w[0] * Iw[2], w[0] * Iw[1] - w[1] * Iw[0])
+    v = (I[0] * wd[0] + gyro[0], I[1] * wd[1] + gyro[1], I[2] * wd[2] + gyro[2])
+    return _matTvec(W_matrix(theta, phi), v)
+
+
+def body_moments(theta: float, phi: float, tau) -> tuple[float, float, float]:
+    """Moments about the body axes for generalized forces tau: M = W^-T tau."""
+    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+    t_psi, t_theta, t_phi = tau
+    return (sth / cph * t_psi - sph * sth / cph * t_theta - cth * t_phi,
+            -t_theta,
+            cth / cph * t_psi - sph * cth / cph * t_theta + sth * t_phi)
+
+
+def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[list[float], int]:
+    """Motor speeds for total thrust u and body moments M, inverting (5) and (7).
+
+    Thrusts are bounded by [k w_min^2, k w_max^2]. When the demand does not fit, the yaw
+    moment gives way first, then roll and pitch together; the total thrust is kept as long
+    as it fits at all. Returns the speeds and a flag: 0 fitted, 1 yaw reduced, 2 roll/pitch
+    reduced too, 3 thrust clipped.
+    """
+    k, l, c = model.k, model.l, model.b / model.k
+    f_lo, f_hi = k * model.w_min**2, k * model.w_max**2
+    u = min(max(u, 4 * f_lo), 4 * f_hi)
+    flag = 0
+
+    def thrusts(sr: float, sy: float):
+        a = 0.5 * (u + sy * M[2] / c)
+        bb = 0.5 * (u - sy * M[2] / c)
+        return (0.5 * (a + sr * M[0] / l), 0.5 * (bb - sr * M[1] / l),
+                0.5 * (a - sr * M[0] / l), 0.5 * (bb + sr * M[1] / l))
+
+    def fits(f):
+        return all(f_lo - 1e-12 <= x <= f_hi + 1e-12 for x in f)
+
+    def largest_share(make):
+        # the largest share in [0, 1] whose thrusts fit (they fit at 0; monotone in between)
+        lo, hi = 0.0, 1.0
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if fits(make(mid)) else (lo, mid)
+        return make(lo)
+
+    f = thrusts(1.0, 1.0)
+    if not fits(f):
+        if fits(thrusts(1.0, 0.0)):
+            flag, f = 1, largest_share(lambda sy: thrusts(1.0, sy))
+        else:
+            flag, f = 2, largest_share(lambda sr: thrusts(sr, 0.0))
+    w = [math.sqrt(min(max(x, f_lo), f_hi) / k) for x in f]
+    return w, flag
+
+
+@dataclass
+class ManualInputs:
+    """Manual values of the four control inputs of section 4.1, in the law's units:
+    throttle u [N]; yaw, pitch, roll: tau~ [rad/s^2]."""
+
+    throttle: float = 0.0
+    yaw: float = 0.0
+    pitch: float = 0.0
+    roll: float = 0.0
+
+
+@dataclass
+class ControllerUnit:
+    """The sampled controller as a co-simulation unit.
+
+    Inputs: the measured pose (x, y, z, psi, theta, phi) and the reference (setpoint and
+    its velocity). Outputs: the four motor speed commands, and what the law computed (see
+    ``OUTPUTS``: u [N] and tau~ [rad/s^2] of (24)-(26), (61), (66), the (67) derivatives,
+    the nu's of (39), (49), (56), and which saturation levels are active).
+    ``do_step(k, t, h)`` samples the inputs at t = k T and computes the commands that the
+    master hands to the plant at the next communication point (the loop's one-step delay).
+    """
+
+    gains: Gains
+    model: Model
+    T: float
+    modes: dict[str, str] = field(default_factory=lambda: dict.fromkeys(AXES, "auto"))
+    manual: ManualInputs = field(default_factory=ManualInputs)
+    name: str = "controller"
+    min_tilt_cos: float = 0.5
+
+    INPUTS = ("x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref", "psi_ref",
+              "vx_ref", "vy_ref", "vz_ref")
+    OUTPUTS = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd", "u", "tau_psi", "tau_theta",
+               "tau_phi", "x_dot", "y_dot", "z_dot", "psi_dot", "theta_dot", "phi_dot",
+               "nu1_theta", "nu2_theta", "nu3_theta", "nu1_phi", "nu2_phi", "nu3_phi",
+               "sat1_theta", "sat2_theta", "sat3_theta", "sat4_theta",
+               "sat1_phi", "sat2_phi", "sat3_phi", "sat4_phi", "alloc_limited")
+
+    def __post_init__(self):
+        self.gains.check()
+        for axis, mode in self.modes.items():
+            if axis not in AXES or mode not in ("auto", "manual"):
+                raise ValueError(f"mode of {axis!r} must be 'auto' or 'manual', got {mode!r}")
+        self.inputs = [0.0] * len(self.INPUTS)
+        self.outputs = [0.0] * len(self.OUTPUTS)
+        self._prev: list[float] | None = None
+        self._chain_t = [0.0] * 7
+        self._chain_p = [0.0] * 7
+
+    def setup(self, t0: float) -> None:
+        """Initial data of the loop break: before its first sample the controller asks for
+        the model's hover speed, which holds a vehicle on the ground and nearly holds one
+        in the air."""
+        self._prev = None
+        hover = math.sqrt(self.model.m * self.model.g / (4 * self.model.k))
+        self.outputs[:4] = [min(hover, self.model.w_max)] * 4
+
+    def set_gains(self, gains: Gains) -> None:
+        gains.check()
+        self.gains = gains
+
+    def set_mode(self, axis: str, mode: str) -> None:
+        if axis not in AXES or mode not in ("auto", "manual"):
+            raise ValueError(f"mode of {axis!r} must be 'auto' or 'manual', got {mode!r}")
+        self.modes[axis] = mode
+
+    def do_step(self, k: int, t: float, h: float) -> None:
+        x, y, z, psi, theta, phi, x_r, y_r, z_r, psi_r, vx_r, vy_r, vz_r = self.inputs
+        T = self.T
+        prev = self._prev if self._prev is not None else self.inputs
+        # (67): backward differences of the sampled pose; the first sample has none
+        xd, yd, zd = (x - prev[0]) / T, (y - prev[1]) / T, (z - prev[2]) / T
+        psid, thetad, phid = (psi - prev[3]) / T, (theta - prev[4]) / T, (phi - prev[5]) / T
+        self._prev = self.inputs[:6]
+
+        g, gains, model = self.model.g, self.gains, self.model
+
+        # altitude (24)-(25) and yaw (26), on the error coordinates
+        r1 = -gains.a_z1 * (zd - vz_r) - gains.a_z2 * (z - z_r)
+        tilt = max(math.cos(theta) * math.cos(phi), self.min_tilt_cos)  # guard of (24)
+        u = (r1 + model.m * g) / tilt
+        tau_psi = -gains.a_psi1 * psid - gains.a_psi2 * wrap_angle(psi - psi_r)
+
+        # horizontal errors in the yaw frame; then pitch (66) and roll (61)
+        c, s = math.cos(psi), math.sin(psi)
+        ex, ey = x - x_r, y - y_r
+        evx, evy = xd - vx_r, yd - vy_r
+        ex, ey = c * ex + s * ey, -s * ex + c * ey
+        evx, evy = c * evx + s * evy, -s * evx + c * evy
+        tau_theta = nested_saturation(theta, thetad, ex, evx, g, gains.M_theta, -1.0,
+                                      self._chain_t)
+        tau_phi = nested_saturation(phi, phid, ey, evy, g, gains.M_phi, 1.0, self._chain_p)
+
+        # section 4.1: any input may be manual
+        modes, manual = self.modes, self.manual
+        if modes["throttle"] == "manual":
+            u = manual.throttle
+        if modes["yaw"] == "manual":
+            tau_psi = manual.yaw
+        if modes["pitch"] == "manual":
+            tau_theta = manual.pitch
+        if modes["roll"] == "manual":
+            tau_phi = manual.roll
+
+        # (15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~, then to the body axes, (7)
+        eta_dot = (psid, thetad, phid)
+        tt = (tau_psi, tau_theta, tau_phi)
+        J = J_matrix(theta, phi, model)
+        Ce = coriolis(theta, phi, eta_dot, model)
+        tau = tuple(Ce[i] + J[i][0] * tt[0] + J[i][1] * tt[1] + J[i][2] * tt[2]
+                    for i in range(3))
+        w, limited = allocate(u, body_moments(theta, phi, tau), model)
+
+        o = self.outputs
+        o[0:4] = w
+        o[4:8] = (u, tau_psi, tau_theta, tau_phi)
+        o[8:14] = (xd, yd, zd, psid, thetad, phid)
+        ct, cp = self._chain_t, self._chain_p
+        o[14:17] = ct[0:3]
+        o[17:20] = cp[0:3]
+        Mt, Mp = gains.M_theta, gains.M_phi
+        o[20:24] = [float(abs(ct[3 + i]) > Mt[i]) for i in range(4)]
+        o[24:28] = [float(abs(cp[3 + i]) > Mp[i]) for i in range(4)]
+        o[28] = float(limited)
+
+    def terminate(self) -> None:
+        pass
+
+
+def gains_from_mapping(d: Mapping[str, float]) -> Gains:
+    """Gains from flat names a_z1, ..., M_theta1..4, M_phi1..4."""
+    return Gains(a_z1=d["a_z1"], a_z2=d["a_z2"], a_psi1=d["a_psi1"], a_psi2=d["a_psi2"],
+                 M_theta=tuple(d[f"M_theta{i}"] for i in range(1, 5)),
+                 M_phi=tuple(d[f"M_phi{i}"] for i in range(1, 5)))
+
+
+def model_fields() -> tuple[str, ...]:
+    return tuple(f.name for f in fields(Model))

@@ -1,0 +1,283 @@
+"""Figures 4 and 5 of the paper from a co-simulation results CSV.
+
+The results file has one row per communication point k T and a header naming its columns
+(SI units: m, rad, N for the throttle u; ``tau_psi``, ``tau_theta``, ``tau_phi`` are the new
+inputs tau~ of (16) in rad/s^2).  Columns other than :data:`REQUIRED_COLUMNS` are read but
+not plotted.
+
+- :func:`figure4`: position (x, y, z) and orientation (psi, theta, phi), measured solid and
+  desired dotted, as the paper's figure 4;
+- :func:`figure5`: the control inputs u, tau~_psi, tau~_theta, tau~_phi, as its figure 5;
+- :func:`write_figures`: both, from a CSV, into a folder.
+
+matplotlib is imported inside the functions only (it is a heavy import and the command line
+must start fast), and figures are drawn on the non-interactive Agg canvas without touching
+pyplot's global state, so this works headless and inside other matplotlib programs.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+REQUIRED_COLUMNS: tuple[str, ...] = (
+    "time",
+    "x", "y", "z", "psi", "theta", "phi",
+    "x_ref", "y_ref", "z_ref", "psi_ref",
+    "u", "tau_psi", "tau_theta", "tau_phi",
+    "w1", "w2", "w3", "w4",
+)
+
+#: figure sizes [in] and resolution [dpi]: figure 4 is 800 x 1000 px, figure 5 800 x 800 px
+FIG4_SIZE = (8.0, 10.0)
+FIG5_SIZE = (8.0, 8.0)
+DPI = 100
+
+# (column, reference column or None for a zero reference, y label)
+_FIG4_ROWS: tuple[tuple[str, str | None, str], ...] = (
+    ("x", "x_ref", r"$x$ [m]"),
+    ("y", "y_ref", r"$y$ [m]"),
+    ("z", "z_ref", r"$z$ [m]"),
+    ("psi", "psi_ref", r"$\psi$ [rad]"),
+    ("theta", None, r"$\theta$ [rad]"),
+    ("phi", None, r"$\phi$ [rad]"),
+)
+
+# (column, saturation key or None, y label, panel name)
+_FIG5_ROWS: tuple[tuple[str, str | None, str, str], ...] = (
+    ("u", None, r"$u$ [N]", "throttle"),
+    ("tau_psi", "psi", r"$\tilde{\tau}_\psi$ [rad/s$^2$]", "yaw"),
+    ("tau_theta", "theta", r"$\tilde{\tau}_\theta$ [rad/s$^2$]", "pitch"),
+    ("tau_phi", "phi", r"$\tilde{\tau}_\phi$ [rad/s$^2$]", "roll"),
+)
+
+_FIG4_CAPTION = "Position and orientation (dotted: desired)"
+_FIG5_CAPTION = "Control inputs (throttle, yaw, pitch, roll)"
+
+Results = Mapping[str, np.ndarray]
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def _parse(text: str, column: str, line: int) -> float:
+    text = text.strip()
+    if text == "":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"line {line}, column {column!r}: not a number: {text!r}") from None
+
+
+def read_results(path: str | Path,
+                 required: tuple[str, ...] = REQUIRED_COLUMNS) -> dict[str, np.ndarray]:
+    """Read a results CSV into ``{column: float array}``, one entry per header column.
+
+    Raises ValueError if the file has no header, if a column of ``required`` is missing (the
+    message names it), if a header name repeats or if a value is not a number.  Empty cells
+    read as NaN.  A last row cut short (a run killed while writing) is dropped; a short row
+    anywhere else is an error.  A file with only a header gives empty arrays.
+    """
+    path = Path(path)
+    with path.open(newline="") as f:
+        rows = [r for r in csv.reader(f) if r and any(c.strip() for c in r)]
+    if not rows:
+        raise ValueError(f"{path}: empty results file, no header")
+    header = [h.strip() for h in rows[0]]
+    seen: set[str] = set()
+    for name in header:
+        if name in seen:
+            raise ValueError(f"{path}: column {name!r} appears twice in the header")
+        seen.add(name)
+    missing = [c for c in required if c not in seen]
+    if missing:
+        raise ValueError(f"{path}: missing required column(s): {', '.join(missing)}")
+
+    body = rows[1:]
+    if body and len(body[-1]) < len(header):
+        body = body[:-1]                      # the last line of an interrupted run
+    data = np.empty((len(body), len(header)))
+    for i, row in enumerate(body):
+        if len(row) != len(header):
+            raise ValueError(f"{path}, line {i + 2}: {len(row)} fields, "
+                             f"the header has {len(header)}")
+        data[i] = [_parse(v, header[j], i + 2) for j, v in enumerate(row)]
+    return {name: data[:, j].copy() for j, name in enumerate(header)}
+
+
+def _check(results: Results, columns: list[str]) -> int:
+    """Check that ``results`` has ``columns`` of one common length; return that length."""
+    missing = [c for c in columns if c not in results]
+    if missing:
+        raise ValueError(f"missing required column(s): {', '.join(missing)}")
+    lengths = {c: np.shape(results[c]) for c in columns}
+    n = lengths[columns[0]]
+    if len(n) != 1 or any(s != n for s in lengths.values()):
+        raise ValueError(f"columns must be 1-D arrays of one length, got {lengths}")
+    return n[0]
+
+
+# --------------------------------------------------------------------------- drawing
+
+
+def _new_figure(size: tuple[float, float], nrows: int):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
+    for ax in axes:
+        ax.grid(True, linewidth=0.5, alpha=0.4)
+    axes[-1].set_xlabel(r"$t$ [s]")
+    return fig, axes
+
+
+def _no_data(fig, axes) -> None:
+    for ax in axes:
+        ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center",
+                fontsize=14, color="0.5")
+        ax.set_xlim(0.0, 1.0)
+        ax.set_yticks([])
+
+
+def _title(title: str | None, caption: str) -> str:
+    return caption if not title else f"{title}: {caption[0].lower()}{caption[1:]}"
+
+
+def build_figure4(results: Results, title: str | None = None) -> Figure:
+    """The paper's figure 4 as a matplotlib Figure (on an Agg canvas), not saved.
+
+    Six stacked axes sharing the time axis: x, y, z [m], psi, theta, phi [rad]; in each the
+    measured value is the solid line labelled "measured" and the reference the dotted line
+    labelled "reference" (x_ref, y_ref, z_ref, psi_ref; zero for theta and phi).
+    """
+    columns = ["time"] + [c for c, _, _ in _FIG4_ROWS] + [r for _, r, _ in _FIG4_ROWS if r]
+    n = _check(results, columns)
+    fig, axes = _new_figure(FIG4_SIZE, len(_FIG4_ROWS))
+    t = np.asarray(results["time"], dtype=float)
+    marker = "." if n == 1 else None
+    for ax, (col, ref, label) in zip(axes, _FIG4_ROWS, strict=True):
+        ax.set_label(col)
+        ax.set_ylabel(label)
+        if n == 0:
+            continue
+        ref_data = (np.asarray(results[ref], dtype=float) if ref
+                    else np.zeros_like(t))
+        ax.plot(t, np.asarray(results[col], dtype=float), "-", color="C0", linewidth=1.2,
+                marker=marker, label="measured", gid=f"{col}:measured")
+        ax.plot(t, ref_data, ":", color="C3", linewidth=1.5, marker=marker,
+                label="reference", gid=f"{col}:reference")
+    if n == 0:
+        _no_data(fig, axes)
+        fig.suptitle(_title(title, _FIG4_CAPTION) + " - no data")
+    else:
+        if n > 1 and t[-1] > t[0]:
+            axes[0].set_xlim(t[0], t[-1])
+        fig.suptitle(_title(title, _FIG4_CAPTION))
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="outside lower center", ncol=2, frameon=False)
+    fig.align_ylabels(axes)
+    return fig
+
+
+def _saturation_levels(saturation: Mapping[str, float] | None) -> dict[str, float]:
+    if not saturation:
+        return {}
+    allowed = {key for _, key, _, _ in _FIG5_ROWS if key}
+    unknown = sorted(set(saturation) - allowed)
+    if unknown:
+        raise ValueError(f"unknown saturation key(s) {unknown}; use {sorted(allowed)}")
+    levels = {}
+    for key, value in saturation.items():
+        level = float(value)
+        if not math.isfinite(level) or level <= 0.0:
+            raise ValueError(f"saturation level {key!r} must be finite and > 0, got {value!r}")
+        levels[key] = level
+    return levels
+
+
+def build_figure5(results: Results, title: str | None = None,
+                  saturation: Mapping[str, float] | None = None) -> Figure:
+    """The paper's figure 5 as a matplotlib Figure (on an Agg canvas), not saved.
+
+    Four stacked axes sharing the time axis: throttle u [N] and the yaw, pitch and roll
+    inputs tau~_psi, tau~_theta, tau~_phi [rad/s^2] of (16), each a solid line labelled
+    "input".  ``saturation``, e.g. ``{"theta": M_theta1, "phi": M_phi1}``, draws the bound
+    +-M of that input as thin dashed lines labelled "saturation".
+    """
+    levels = _saturation_levels(saturation)
+    columns = ["time"] + [c for c, _, _, _ in _FIG5_ROWS]
+    n = _check(results, columns)
+    fig, axes = _new_figure(FIG5_SIZE, len(_FIG5_ROWS))
+    t = np.asarray(results["time"], dtype=float)
+    marker = "." if n == 1 else None
+    for ax, (col, key, label, name) in zip(axes, _FIG5_ROWS, strict=True):
+        ax.set_label(col)
+        ax.set_ylabel(label)
+        ax.set_title(name, loc="left", fontsize="medium")
+        if n == 0:
+            continue
+        ax.plot(t, np.asarray(results[col], dtype=float), "-", color="C0", linewidth=1.2,
+                marker=marker, label="input", gid=f"{col}:input")
+        if key in levels:
+            m = levels[key]
+            for sign in (1.0, -1.0):
+                ax.axhline(sign * m, linestyle="--", linewidth=0.8, color="0.35",
+                           label=f"saturation $\\pm M_1$ = $\\pm${m:g}" if sign > 0 else None,
+                           gid=f"{col}:saturation")
+            ax.legend(loc="upper right", fontsize="small", frameon=False)
+    if n == 0:
+        _no_data(fig, axes)
+        fig.suptitle(_title(title, _FIG5_CAPTION) + " - no data")
+    else:
+        if n > 1 and t[-1] > t[0]:
+            axes[0].set_xlim(t[0], t[-1])
+        fig.suptitle(_title(title, _FIG5_CAPTION))
+    fig.align_ylabels(axes)
+    return fig
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, format="png")
+    return path
+
+
+def figure4(results: Results, path: str | Path, title: str | None = None) -> Figure:
+    """Draw figure 4 (see :func:`build_figure4`), save it as a PNG at ``path``, return it."""
+    fig = build_figure4(results, title)
+    _save(fig, path)
+    return fig
+
+
+def figure5(results: Results, path: str | Path, title: str | None = None,
+            saturation: Mapping[str, float] | None = None) -> Figure:
+    """Draw figure 5 (see :func:`build_figure5`), save it as a PNG at ``path``, return it."""
+    fig = build_figure5(results, title, saturation)
+    _save(fig, path)
+    return fig
+
+
+def write_figures(results_csv: str | Path, out_dir: str | Path, title: str | None = None,
+                  saturation: Mapping[str, float] | None = None) -> list[Path]:
+    """Read ``results_csv`` and write ``out_dir/fig4.png`` and ``out_dir/fig5.png``.
+
+    Returns the two paths.  ``out_dir`` is created if needed.
+    """
+    results = read_results(results_csv)
+    out_dir = Path(out_dir)
+    paths = [out_dir / "fig4.png", out_dir / "fig5.png"]
+    figure4(results, paths[0], title)
+    figure5(results, paths[1], title, saturation)
+    return paths

@@ -1,0 +1,389 @@
+"""Scenario files (TOML): validation with errors that name the file, the key and what was
+expected, and the system (units and connections) that a scenario describes.
+
+See ``docs/scenarios.md`` for every key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from fractions import Fraction
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .controller import AXES, ControllerUnit, Gains, ManualInputs, Model
+from .reference import Circle, Hold, Line, Waypoints
+from .units import DisturbanceUnit, Gust, PlantUnit, ReferenceUnit, SensorUnit
+
+#: Altitude and yaw gains by pole placement on the linearised loops (29), (30): a double
+#: pole at s = -2 for m z_ddot = r1 gives a_z1 = 4 m, a_z2 = 4 m; for psi_ddot = tau~_psi,
+#: a_psi1 = 4, a_psi2 = 4 (``quadcosim analyze`` recomputes them).
+NOMINAL_MASS = 0.52
+SI_GAINS = {"a_z1": 4 * NOMINAL_MASS, "a_z2": 4 * NOMINAL_MASS, "a_psi1": 4.0, "a_psi2": 4.0}
+#: The paper's saturation levels (section 4.2).
+PAPER_M = (2.0, 1.0, 0.2, 0.1)
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Mode = Literal["auto", "manual"]
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid; ``lines`` holds one message per problem."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = lines
+        super().__init__("\n".join(lines))
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Simulation(_Strict):
+    stop_time: Positive = 20.0
+    step: Finite | str = "1/14"
+
+    @field_validator("step")
+    @classmethod
+    def _step(cls, v):
+        try:
+            f = Fraction(v) if isinstance(v, str) else Fraction(v).limit_denominator(10**9)
+        except (ValueError, ZeroDivisionError) as e:
+            raise ValueError(f"a step in seconds, like 0.05 or \"1/14\" ({e})") from None
+        if f <= 0:
+            raise ValueError("the step must be positive")
+        return str(f)
+
+    @property
+    def T(self) -> Fraction:
+        return Fraction(self.step)
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(Fraction(self.stop_time).limit_denominator(10**9) / self.T))
+
+
+class Initial(_Strict):
+    x: Finite = 0.0
+    y: Finite = 0.0
+    z: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    psi: Finite = 0.0
+    theta: Annotated[float, Field(ge=-1.5, le=1.5)] = 0.0
+    phi: Annotated[float, Field(ge=-1.5, le=1.5)] = 0.0
+
+
+class HoldTrajectory(_Strict):
+    type: Literal["hold"]
+
+
+class WaypointsTrajectory(_Strict):
+    type: Literal["waypoints"]
+    points: list[tuple[Finite, Finite, Finite]] = Field(min_length=1)
+    speed: Positive
+    start: NonNegative = 0.0
+
+
+class LineTrajectory(_Strict):
+    type: Literal["line"]
+    start_point: tuple[Finite, Finite, Finite]
+    end_point: tuple[Finite, Finite, Finite]
+    speed: Positive
+    start: NonNegative = 0.0
+
+
+class CircleTrajectory(_Strict):
+    type: Literal["circle"]
+    center: tuple[Finite, Finite]
+    radius: Positive
+    period: Positive
+    start: NonNegative = 0.0
+
+
+Trajectory = Annotated[HoldTrajectory | WaypointsTrajectory | LineTrajectory | CircleTrajectory,
+                       Field(discriminator="type")]
+
+
+class Reference(_Strict):
+    x: Finite = 0.0
+    y: Finite = 0.0
+    z: NonNegative = 0.3
+    psi: Finite = 0.0
+    trajectory: Trajectory | None = None
+
+    def build(self):
+        tr = self.trajectory
+        if tr is None or tr.type == "hold":
+            return Hold(self.x, self.y, self.z, self.psi)
+        if tr.type == "waypoints":
+            return Waypoints(tuple(tuple(p) for p in tr.points), tr.speed, tr.start, self.psi)
+        if tr.type == "line":
+            return Line(tr.start_point, tr.end_point, tr.speed, tr.start, self.psi)
+        return Circle(tuple(tr.center), tr.radius, self.z, tr.period, tr.start, self.psi)
+
+
+class PlantSection(_Strict):
+    """The plant FMU's parameters (the truth the controller may not know)."""
+
+    mass: Positive = NOMINAL_MASS
+    Ixx: Positive | None = None
+    Iyy: Positive | None = None
+    Izz: Positive | None = None
+    l: Positive | None = None
+    k: Positive | None = None
+    b: NonNegative | None = None
+    tau_motor: NonNegative | None = None
+    w_min: NonNegative | None = None
+    w_max: Positive | None = None
+    g: NonNegative | None = None
+    substeps: Annotated[int, Field(ge=1, le=100000)] = 100
+
+    def fmu_params(self) -> dict[str, float]:
+        p = {"m": self.mass}
+        for name in ("Ixx", "Iyy", "Izz", "l", "k", "b", "tau_motor", "w_min", "w_max", "g"):
+            v = getattr(self, name)
+            if v is not None:
+                p[name] = v
+        return p
+
+
+class ModesSection(_Strict):
+    throttle: Mode = "auto"
+    yaw: Mode = "auto"
+    pitch: Mode = "auto"
+    roll: Mode = "auto"
+
+
+class ManualSection(_Strict):
+    throttle: NonNegative = 0.0
+    yaw: Finite = 0.0
+    pitch: Finite = 0.0
+    roll: Finite = 0.0
+
+
+class ControllerSection(_Strict):
+    a_z1: Positive = SI_GAINS["a_z1"]
+    a_z2: Positive = SI_GAINS["a_z2"]
+    a_psi1: Positive = SI_GAINS["a_psi1"]
+    a_psi2: Positive = SI_GAINS["a_psi2"]
+    M_theta1: Positive = PAPER_M[0]
+    M_theta2: Positive = PAPER_M[1]
+    M_theta3: Positive = PAPER_M[2]
+    M_theta4: Positive = PAPER_M[3]
+    M_phi1: Positive = PAPER_M[0]
+    M_phi2: Positive = PAPER_M[1]
+    M_phi3: Positive = PAPER_M[2]
+    M_phi4: Positive = PAPER_M[3]
+    # the controller's model of the vehicle
+    mass: Positive = NOMINAL_MASS
+    Ixx: Positive = Model.Ixx
+    Iyy: Positive = Model.Iyy
+    Izz: Positive = Model.Izz
+    l: Positive = Model.l
+    k: Positive = Model.k
+    b: NonNegative = Model.b
+    g: Positive = Model.g
+    w_min: NonNegative = Model.w_min
+    w_max: Positive = Model.w_max
+    modes: ModesSection = ModesSection()
+    manual: ManualSection = ManualSection()
+
+    @model_validator(mode="after")
+    def _inequalities(self):
+        self.gains().check()
+        return self
+
+    def gains(self) -> Gains:
+        return Gains(self.a_z1, self.a_z2, self.a_psi1, self.a_psi2,
+                     (self.M_theta1, self.M_theta2, self.M_theta3, self.M_theta4),
+                     (self.M_phi1, self.M_phi2, self.M_phi3, self.M_phi4))
+
+    def model(self) -> Model:
+        return Model(m=self.mass, Ixx=self.Ixx, Iyy=self.Iyy, Izz=self.Izz, l=self.l,
+                     k=self.k, b=self.b, g=self.g, w_min=self.w_min, w_max=self.w_max)
+
+
+class SensorSection(_Strict):
+    noise_position: NonNegative = 0.0  # standard deviation [m]
+    noise_angle: NonNegative = 0.0  # standard deviation [rad]
+    seed: int = 0
+
+
+class GustSection(_Strict):
+    start: NonNegative
+    duration: Positive
+    force: tuple[Finite, Finite, Finite]
+    rise: NonNegative = 0.0
+
+
+class DisturbanceSection(_Strict):
+    gusts: list[GustSection] = []
+
+
+class ScriptEvent(_Strict):
+    time: NonNegative
+    modes: dict[Literal["throttle", "yaw", "pitch", "roll"], Mode] = {}
+    manual: dict[Literal["throttle", "yaw", "pitch", "roll"], Finite] = {}
+    reference: dict[Literal["x", "y", "z", "psi"], Finite] = {}
+
+
+class Expect(_Strict):
+    """Pass/fail criteria that ``quadcosim verify`` checks."""
+
+    settle_time: Positive | None = None  # within tolerance (and psi_tolerance) from then on
+    tolerance: Positive = 0.02  # position error [m]
+    psi_tolerance: Positive = 0.01  # [rad]
+    final_error: Positive | None = None  # position error at the end [m]
+    max_abs_theta: Positive | None = None
+    max_abs_phi: Positive | None = None
+    max_abs_psi: Positive | None = None
+    min_z: Finite | None = None
+    max_z: Finite | None = None
+    tau_within_M1: bool = False  # |tau~_theta| <= M_theta1, |tau~_phi| <= M_phi1 always
+    proof_phases: bool = False  # the bounds of section 3.2 after T1, T2, T3
+    max_tracking_error: Positive | None = None  # horizontal error after tracking_after
+    tracking_after: NonNegative = 0.0
+    completes: bool = True  # the run ends without a unit failing
+
+
+class Scenario(_Strict):
+    name: str = ""
+    description: str = ""
+    simulation: Simulation = Simulation()
+    initial: Initial = Initial()
+    reference: Reference = Reference()
+    plant: PlantSection = PlantSection()
+    controller: ControllerSection = ControllerSection()
+    sensor: SensorSection = SensorSection()
+    disturbance: DisturbanceSection = DisturbanceSection()
+    script: list[ScriptEvent] = []
+    expect: Expect | None = None
+
+    # ---- the system it describes ---------------------------------------------------
+    def fmu_params(self) -> dict[str, float]:
+        i = self.initial
+        p = self.plant.fmu_params()
+        p.update({"x0": i.x, "y0": i.y, "z0": i.z, "psi0": i.psi, "theta0": i.theta,
+                  "phi0": i.phi, "solver_step": float(self.simulation.T) / self.plant.substeps})
+        return p
+
+    def build(self, fmu=None):
+        """(units, connections) of the closed loop."""
+        T = self.simulation.T
+        c = self.controller
+        plant = PlantUnit(self.fmu_params(), fmu=fmu)
+        sensor = SensorUnit(self.sensor.noise_position, self.sensor.noise_angle,
+                            self.sensor.seed)
+        reference = ReferenceUnit(self.reference.build())
+        disturbance = DisturbanceUnit(tuple(Gust(g.start, g.duration, tuple(g.force), g.rise)
+                                            for g in self.disturbance.gusts))
+        controller = ControllerUnit(c.gains(), c.model(), float(T),
+                                    modes=dict(c.modes.model_dump()),
+                                    manual=ManualInputs(**c.manual.model_dump()))
+        pose = ("x", "y", "z", "psi", "theta", "phi")
+        conns = [(f"plant.{v}", f"sensor.{v}") for v in pose]
+        conns += [(f"sensor.{v}", f"controller.{v}") for v in pose]
+        conns += [(f"reference.{v}", f"controller.{v}") for v in ReferenceUnit.OUTPUTS]
+        conns += [(f"controller.w{i}_cmd", f"plant.w{i}_cmd") for i in range(1, 5)]
+        conns += [(f"disturbance.{v}", f"plant.{v}") for v in DisturbanceUnit.OUTPUTS]
+        return [plant, sensor, reference, disturbance, controller], conns
+
+    def script_runner(self, T: Fraction):
+        """script(master, k): apply the scenario's events at their communication points."""
+        by_step: dict[int, list[ScriptEvent]] = {}
+        for ev in self.script:
+            k = int(round(Fraction(ev.time).limit_denominator(10**9) / T))
+            by_step.setdefault(k, []).append(ev)
+
+        def run(master, k):
+            for ev in by_step.get(k, ()):
+                ctl = master.by_name["controller"]
+                for axis, mode in ev.modes.items():
+                    ctl.set_mode(axis, mode)
+                for axis, v in ev.manual.items():
+                    setattr(ctl.manual, axis, v)
+                if ev.reference:
+                    ref = master.by_name["reference"]
+                    now = ref.reference(master.time_of(k))
+                    cur = dict(zip(("x", "y", "z", "psi"), now[:4], strict=True))
+                    cur.update(ev.reference)
+                    ref.reference = Hold(cur["x"], cur["y"], cur["z"], cur["psi"])
+
+        return run if by_step else None
+
+
+# ---- loading -------------------------------------------------------------------------
+
+def _set_dotted(d: dict, key: str, value: Any) -> None:
+    parts = key.split(".")
+    for p in parts[:-1]:
+        d = d.setdefault(p, {})
+        if not isinstance(d, dict):
+            raise ScenarioError([f"--set {key}: {p!r} is not a table"])
+    d[parts[-1]] = value
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """'controller.a_z1=2.5' -> ('controller.a_z1', 2.5); values are TOML (strings may be
+    bare)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ScenarioError([f"--set {text!r}: expected KEY=VALUE, e.g. controller.a_z1=2.5"])
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key.strip(), value
+
+
+def _format_errors(source: str, e: ValidationError) -> list[str]:
+    lines = []
+    for err in e.errors():
+        loc = [str(p) for p in err["loc"] if not str(p).startswith("function-")]
+        # drop union/tag branch names that pydantic puts into the location
+        loc = [p for p in loc if p not in ("hold", "waypoints", "line", "circle")
+               or p == loc[-1]]
+        key = ".".join(loc) if loc else "(top level)"
+        msg = err["msg"].removeprefix("Value error, ")
+        got = err.get("input")
+        if err["type"] == "extra_forbidden":
+            lines.append(f"{source}: unknown key '{key}'")
+        elif err["type"] == "missing":
+            lines.append(f"{source}: missing key '{key}'")
+        else:
+            shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
+            lines.append(f"{source}: key '{key}': {msg}{shown}")
+    return lines
+
+
+def load(path: str | Path, overrides: list[str] | None = None,
+         stop_time: float | None = None) -> Scenario:
+    """Read and validate a scenario file; ScenarioError lists every problem, one a line."""
+    path = Path(path)
+    source = str(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError([f"{source}: no such file"]) from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError([f"{source}: not valid TOML: {e}"]) from None
+    for text in overrides or ():
+        _set_dotted(data, *parse_assignment(text))
+    if stop_time is not None:
+        _set_dotted(data, "simulation.stop_time", stop_time)
+    data.setdefault("name", path.stem)
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise ScenarioError(_format_errors(source, e)) from None
+
+
+def finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+__all__ = ["AXES", "Scenario", "ScenarioError", "load", "parse_assignment"]

@@ -1,0 +1,115 @@
+"""``quadcosim verify``: check a scenario's ``[expect]`` criteria; a CI gate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Check:
+    scenario: str
+    name: str
+    expected: str
+    actual: str
+    passed: bool
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "never"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
+    """The checks of the scenario's [expect] table against a run's summary."""
+    exp = scenario.expect
+    name = scenario.name
+    if exp is None:
+        return []
+    checks: list[Check] = []
+
+    def add(label, expected, actual, ok):
+        checks.append(Check(name, label, expected, _fmt(actual), bool(ok)))
+
+    completed = summary["status"] == "completed"
+    if exp.completes:
+        add("completes", "completed", summary["status"] + (
+            f" ({summary['reason']})" if summary["reason"] else ""), completed)
+    peak = summary["peak"]
+
+    def le(label, actual, bound):
+        add(label, f"<= {bound:g}", actual, actual is not None and actual <= bound)
+
+    if exp.settle_time is not None:
+        tol = summary["settle_tolerance"]
+        le(f"settle time (within {tol['position']:g} m, {tol['psi']:g} rad) [s]",
+           summary["settle_time"], exp.settle_time)
+    if exp.final_error is not None:
+        le("final position error [m]", summary["final_error"], exp.final_error)
+    for axis in ("theta", "phi", "psi"):
+        bound = getattr(exp, f"max_abs_{axis}")
+        if bound is not None:
+            le(f"max |{axis}| [rad]", peak[axis], bound)
+    if exp.min_z is not None:
+        add("min z [m]", f">= {exp.min_z:g}", peak["min_z"],
+            peak["min_z"] is not None and peak["min_z"] >= exp.min_z)
+    if exp.max_z is not None:
+        le("max z [m]", peak["max_z"], exp.max_z)
+    c = scenario.controller
+    if exp.tau_within_M1:
+        for axis, M1 in (("theta", c.M_theta1), ("phi", c.M_phi1)):
+            le(f"max |tau~_{axis}| (M_{axis}1) [rad/s^2]", peak[f"tau_{axis}"], M1 + 1e-12)
+    if exp.proof_phases:
+        horizon = exp.settle_time if exp.settle_time is not None else summary["t_end"] / 2
+        for axis, ph in summary["proof_phases"].items():
+            M = ph["M"]
+            for key, what in (("T1", f"|{axis}_dot| <= {M[1]:g}"),
+                              ("T2", f"|nu1| <= {M[2]:g}"), ("T3", f"|nu2| <= {M[3]:g}")):
+                le(f"{key} of {axis}: {what} from then on [s]", ph[key], horizon)
+    if exp.max_tracking_error is not None:
+        le(f"tracking error after {exp.tracking_after:g} s [m]",
+           summary["max_tracking_error"], exp.max_tracking_error)
+    return checks
+
+
+def format_table(checks: list[Check]) -> str:
+    if not checks:
+        return "no [expect] criteria"
+    w_s = max(len(c.scenario) for c in checks)
+    w_n = max(len(c.name) for c in checks)
+    w_e = max(len(c.expected) for c in checks)
+    lines = []
+    for c in checks:
+        mark = "PASS" if c.passed else "FAIL"
+        lines.append(f"{mark}  {c.scenario:<{w_s}}  {c.name:<{w_n}}  {c.expected:<{w_e}}  "
+                     f"{c.actual}")
+    return "\n".join(lines)
+
+
+def write_junit(path: str | Path, checks: list[Check], times: dict[str, float]) -> None:
+    """JUnit XML: a test suite per scenario, a test case per check."""
+    root = ET.Element("testsuites", name="quadcosim verify")
+    by_scn: dict[str, list[Check]] = {}
+    for c in checks:
+        by_scn.setdefault(c.scenario, []).append(c)
+    for scn in times:
+        cs = by_scn.get(scn, [])
+        suite = ET.SubElement(root, "testsuite", name=scn, tests=str(len(cs)),
+                              failures=str(sum(not c.passed for c in cs)), errors="0",
+                              time=f"{times[scn]:.3f}")
+        for c in cs:
+            case = ET.SubElement(suite, "testcase", classname=f"scenario.{scn}", name=c.name)
+            if not c.passed:
+                f = ET.SubElement(case, "failure", message=f"expected {c.expected}, got "
+                                                           f"{c.actual}")
+                f.text = f"{c.name}: expected {c.expected}, got {c.actual}"
+    tree = ET.ElementTree(root)
+    ET.indent(tree)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tree.write(path, encoding="utf-8", xml_declaration=True)

@@ -1,0 +1,212 @@
+"""Figures 4 and 5 (quadcosim.cosim.plots): the PNGs are written and show the CSV's data."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from quadcosim.cosim import plots  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+T = 1.0 / 14.0
+
+
+def synthetic_results(duration: float = 3.0) -> dict[str, np.ndarray]:
+    """A decaying response towards hover at 30 cm, sampled at k T, with an unknown column."""
+    t = np.arange(0.0, duration + 1e-9, T)
+    d = {"time": t}
+    d["x_ref"] = 0.1 * np.sin(0.5 * t)
+    d["y_ref"] = np.zeros_like(t)
+    d["z_ref"] = np.full_like(t, 0.3)
+    d["psi_ref"] = np.full_like(t, 0.05)
+    d["x"] = d["x_ref"] + 0.2 * np.exp(-t) * np.cos(2 * t)
+    d["y"] = -0.1 * np.exp(-0.7 * t)
+    d["z"] = 0.3 * (1 - np.exp(-1.5 * t))
+    d["psi"] = 0.05 + 0.2 * np.exp(-t)
+    d["theta"] = 0.05 * np.exp(-t) * np.sin(3 * t)
+    d["phi"] = -0.03 * np.exp(-t) * np.sin(3 * t)
+    d["u"] = 4.9 + 2.0 * np.exp(-2 * t)
+    d["tau_psi"] = -0.4 * np.exp(-t)
+    d["tau_theta"] = np.clip(-3 * np.exp(-t) * np.cos(3 * t), -2, 2)
+    d["tau_phi"] = np.clip(2.5 * np.exp(-t) * np.cos(3 * t), -2, 2)
+    for i in range(1, 5):
+        d[f"w{i}"] = 650.0 + 10 * i * np.exp(-t)
+    d["battery_voltage"] = np.full_like(t, 11.1)       # not a known column: ignored
+    return d
+
+
+def write_csv(path, results: dict[str, np.ndarray], columns=None) -> None:
+    columns = list(results) if columns is None else columns
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(columns)
+        for i in range(len(results["time"])):
+            w.writerow([repr(float(results[c][i])) for c in columns])
+
+
+def png_shape(path):
+    """(height, width) of a PNG, after checking its magic bytes."""
+    from matplotlib.image import imread
+
+    with open(path, "rb") as f:
+        assert f.read(8) == PNG_MAGIC, f"{path} is not a PNG"
+    return imread(path).shape[:2]
+
+
+def line(fig, axes_label: str, gid: str):
+    (ax,) = [a for a in fig.axes if a.get_label() == axes_label]
+    found = [ln for ln in ax.get_lines() if ln.get_gid() == gid]
+    assert found, f"no line {gid!r} in axes {axes_label!r}"
+    return found
+
+
+@pytest.fixture(scope="module")
+def data():
+    return synthetic_results()
+
+
+@pytest.fixture(scope="module")
+def csv_path(tmp_path_factory, data):
+    path = tmp_path_factory.mktemp("results") / "results.csv"
+    write_csv(path, data)
+    return path
+
+
+def test_module_import_does_not_import_matplotlib():
+    code = "import sys, quadcosim.cosim.plots; assert 'matplotlib' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_read_results_round_trip(csv_path, data):
+    results = plots.read_results(csv_path)
+    assert set(results) == set(data)
+    for name, values in data.items():
+        np.testing.assert_array_equal(results[name], values)
+
+
+def test_write_figures_writes_two_pngs_of_the_documented_size(csv_path, tmp_path):
+    paths = plots.write_figures(csv_path, tmp_path / "figs", title="hover",
+                                saturation={"theta": 2.0, "phi": 2.0})
+    assert paths == [tmp_path / "figs" / "fig4.png", tmp_path / "figs" / "fig5.png"]
+    w4, h4 = (round(s * plots.DPI) for s in plots.FIG4_SIZE)
+    w5, h5 = (round(s * plots.DPI) for s in plots.FIG5_SIZE)
+    assert png_shape(paths[0]) == (h4, w4) == (1000, 800)
+    assert png_shape(paths[1]) == (h5, w5)
+
+
+def test_figure4_lines_are_the_csv_columns(csv_path, data, tmp_path):
+    results = plots.read_results(csv_path)
+    fig = plots.figure4(results, tmp_path / "fig4.png")
+    assert png_shape(tmp_path / "fig4.png") == (1000, 800)
+    assert [a.get_label() for a in fig.axes] == ["x", "y", "z", "psi", "theta", "phi"]
+    refs = {"x": "x_ref", "y": "y_ref", "z": "z_ref", "psi": "psi_ref"}
+    for col in ["x", "y", "z", "psi", "theta", "phi"]:
+        (measured,) = line(fig, col, f"{col}:measured")
+        (reference,) = line(fig, col, f"{col}:reference")
+        np.testing.assert_array_equal(measured.get_xdata(), data["time"])
+        np.testing.assert_array_equal(measured.get_ydata(), data[col])
+        np.testing.assert_array_equal(reference.get_xdata(), data["time"])
+        expected_ref = data[refs[col]] if col in refs else np.zeros_like(data["time"])
+        np.testing.assert_array_equal(reference.get_ydata(), expected_ref)
+        assert measured.get_linestyle() == "-"
+        assert reference.get_linestyle() == ":"
+    # the z panel in particular: solid z, dotted z_ref
+    (z_line,) = line(fig, "z", "z:measured")
+    np.testing.assert_array_equal(z_line.get_ydata(), data["z"])
+    # shared time axis, labelled once at the bottom; units in the y labels
+    assert fig.axes[-1].get_xlabel() == "$t$ [s]"
+    assert all(a.get_shared_x_axes().joined(a, fig.axes[0]) for a in fig.axes)
+    assert [a.get_ylabel().split()[-1] for a in fig.axes] == ["[m]"] * 3 + ["[rad]"] * 3
+    labels = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    assert labels == ["measured", "reference"]
+
+
+def test_figure5_lines_and_saturation(data, tmp_path):
+    fig = plots.figure5(data, tmp_path / "fig5.png", saturation={"theta": 2.0, "phi": 1.5})
+    assert [a.get_label() for a in fig.axes] == ["u", "tau_psi", "tau_theta", "tau_phi"]
+    for col in ["u", "tau_psi", "tau_theta", "tau_phi"]:
+        (ln,) = line(fig, col, f"{col}:input")
+        np.testing.assert_array_equal(ln.get_xdata(), data["time"])
+        np.testing.assert_array_equal(ln.get_ydata(), data[col])
+    for col, m in [("tau_theta", 2.0), ("tau_phi", 1.5)]:
+        sat = line(fig, col, f"{col}:saturation")
+        assert sorted(float(s.get_ydata()[0]) for s in sat) == [-m, m]
+        assert all(s.get_linestyle() == "--" for s in sat)
+    for col in ["u", "tau_psi"]:
+        (ax,) = [a for a in fig.axes if a.get_label() == col]
+        assert not [ln for ln in ax.get_lines() if ln.get_gid() == f"{col}:saturation"]
+    assert fig.axes[0].get_ylabel() == "$u$ [N]"
+    assert all("[rad/s$^2$]" in a.get_ylabel() for a in fig.axes[1:])
+    # without saturation: no dashed lines at all
+    fig = plots.build_figure5(data)
+    assert all(ln.get_linestyle() == "-" for a in fig.axes for ln in a.get_lines())
+
+
+def test_header_only_csv_gives_no_data_figures(tmp_path):
+    path = tmp_path / "empty.csv"
+    path.write_text(",".join(plots.REQUIRED_COLUMNS) + "\n")
+    results = plots.read_results(path)
+    assert all(len(v) == 0 for v in results.values())
+    paths = plots.write_figures(path, tmp_path / "figs", saturation={"theta": 2.0})
+    assert png_shape(paths[0]) == (1000, 800)
+    assert png_shape(paths[1]) == (800, 800)
+    for fig in (plots.build_figure4(results), plots.build_figure5(results)):
+        texts = [t.get_text() for a in fig.axes for t in a.texts]
+        assert texts == ["no data"] * len(fig.axes)
+
+
+def test_early_stop_with_cut_last_line(tmp_path, data):
+    path = tmp_path / "short.csv"
+    write_csv(path, {k: v[:5] for k, v in data.items()})
+    with open(path, "a") as f:
+        f.write("0.357,0.1,0.2")                  # killed while writing row 6
+    results = plots.read_results(path)
+    assert len(results["time"]) == 5
+    fig = plots.build_figure4(results)
+    (z_line,) = line(fig, "z", "z:measured")
+    np.testing.assert_array_equal(z_line.get_ydata(), data["z"][:5])
+
+
+@pytest.mark.parametrize("column", ["z_ref", "tau_phi", "w4", "time"])
+def test_missing_column_is_named(tmp_path, data, column):
+    path = tmp_path / "missing.csv"
+    write_csv(path, data, [c for c in data if c != column])
+    with pytest.raises(ValueError, match=rf"\b{column}\b"):
+        plots.read_results(path)
+    with pytest.raises(ValueError, match=rf"\b{column}\b"):
+        plots.write_figures(path, tmp_path / "figs")
+    assert not (tmp_path / "figs").exists()
+
+
+def test_builders_check_their_columns(data):
+    with pytest.raises(ValueError, match="psi_ref"):
+        plots.build_figure4({k: v for k, v in data.items() if k != "psi_ref"})
+    with pytest.raises(ValueError, match="tau_theta"):
+        plots.build_figure5({k: v for k, v in data.items() if k != "tau_theta"})
+    with pytest.raises(ValueError, match="one length"):
+        plots.build_figure4({**data, "z": data["z"][:-1]})
+
+
+def test_bad_input(tmp_path, data):
+    path = tmp_path / "bad.csv"
+    write_csv(path, {k: v[:3] for k, v in data.items()})
+    text = path.read_text().splitlines()
+    fields = text[2].split(",")
+    fields[3] = "oops"
+    text[2] = ",".join(fields)
+    path.write_text("\n".join(text) + "\n")
+    with pytest.raises(ValueError, match="line 3.*oops"):
+        plots.read_results(path)
+    (tmp_path / "void.csv").write_text("")
+    with pytest.raises(ValueError, match="no header"):
+        plots.read_results(tmp_path / "void.csv")
+    with pytest.raises(ValueError, match="unknown saturation"):
+        plots.build_figure5(data, saturation={"pitch": 2.0})
+    with pytest.raises(ValueError, match="> 0"):
+        plots.build_figure5(data, saturation={"theta": -1.0})
