@@ -99,53 +99,105 @@ def nested_saturation(angle: float, rate: float, pos: float, vel: float, g: floa
     return -sat(s1, M[0])
 
 
-def W_matrix(theta: float, phi: float) -> tuple[tuple[float, ...], ...]:
-    """w_body = W(eta) eta_dot for the plant's convention R = Rz(psi) Rx(-phi) Ry(-theta)
-    (columns psi, theta, phi); see docs/model.md."""
-    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+def trig(theta: float, phi: float) -> tuple[float, float, float, float]:
+    """(sin theta, cos theta, sin phi, cos phi), computed once per sample."""
+    return math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+
+
+def _W(tr):
+    sth, cth, sph, cph = tr
     return ((sth * cph, 0.0, -cth), (-sph, -1.0, 0.0), (cth * cph, 0.0, sth))
 
 
-def _matvec(A, v):
-    return tuple(A[i][0] * v[0] + A[i][1] * v[1] + A[i][2] * v[2] for i in range(3))
+def W_matrix(theta: float, phi: float) -> tuple[tuple[float, ...], ...]:
+    """w_body = W(eta) eta_dot for the plant's convention R = Rz(psi) Rx(-phi) Ry(-theta)
+    (columns psi, theta, phi); see docs/model.md."""
+    return _W(trig(theta, phi))
 
 
-def _matTvec(A, v):
-    return tuple(A[0][j] * v[0] + A[1][j] * v[1] + A[2][j] * v[2] for j in range(3))
+def _J(tr, model: Model):
+    sth, cth, sph, cph = tr
+    Ix, Iy, Iz = model.Ixx, model.Iyy, model.Izz
+    a, c = sth * cph, cth * cph  # W[0][0], W[2][0]
+    j00 = Ix * a * a + Iy * sph * sph + Iz * c * c
+    j02 = -Ix * a * cth + Iz * c * sth
+    j22 = Ix * cth * cth + Iz * sth * sth
+    return ((j00, Iy * sph, j02), (Iy * sph, Iy, 0.0), (j02, 0.0, j22))
 
 
 def J_matrix(theta: float, phi: float, model: Model):
-    """J(eta) = W^T I W of (2) and (14)."""
-    W = W_matrix(theta, phi)
-    I = (model.Ixx, model.Iyy, model.Izz)
-    return tuple(tuple(sum(W[k][i] * I[k] * W[k][j] for k in range(3)) for j in range(3))
-                 for i in range(3))
+    """J(eta) = W^T I W of (2) and (14), written out (W as in :func:`W_matrix`)."""
+    return _J(trig(theta, phi), model)
+
+
+def _coriolis(tr, eta_dot, model: Model):
+    psi_d, theta_d, phi_d = eta_dot
+    sth, cth, sph, cph = tr
+    # w = W eta_dot
+    w0 = sth * cph * psi_d - cth * phi_d
+    w1 = -sph * psi_d - theta_d
+    w2 = cth * cph * psi_d + sth * phi_d
+    # W_dot eta_dot = (dW/dtheta theta_dot + dW/dphi phi_dot) eta_dot
+    wd0 = theta_d * (cth * cph * psi_d + sth * phi_d) - phi_d * sth * sph * psi_d
+    wd1 = -phi_d * cph * psi_d
+    wd2 = theta_d * (-sth * cph * psi_d + cth * phi_d) - phi_d * cth * sph * psi_d
+    Ix, Iy, Iz = model.Ixx, model.Iyy, model.Izz
+    # v = I W_dot eta_dot + w x (I w)
+    v0 = Ix * wd0 + (Iz - Iy) * w1 * w2
+    v1 = Iy * wd1 + (Ix - Iz) * w2 * w0
+    v2 = Iz * wd2 + (Iy - Ix) * w0 * w1
+    # W^T v
+    return (sth * cph * v0 - sph * v1 + cth * cph * v2, -v1, -cth * v0 + sth * v2)
 
 
 def coriolis(theta: float, phi: float, eta_dot, model: Model):
     """C(eta, eta_dot) eta_dot of (10)-(12). For T_rot = 1/2 w^T I w with w = W eta_dot the
     Euler-Lagrange equations give C eta_dot = W^T (I W_dot eta_dot + w x I w)."""
-    psi_d, theta_d, phi_d = eta_dot
-    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
-    w = _matvec(W_matrix(theta, phi), eta_dot)
-    # W_dot eta_dot = (dW/dtheta theta_dot + dW/dphi phi_dot) eta_dot
-    wd = (theta_d * (cth * cph * psi_d + sth * phi_d) - phi_d * sth * sph * psi_d,
-          -phi_d * cph * psi_d,
-          theta_d * (-sth * cph * psi_d + cth * phi_d) - phi_d * cth * sph * psi_d)
-    I = (model.Ixx, model.Iyy, model.Izz)
-    Iw = (I[0] * w[0], I[1] * w[1], I[2] * w[2])
-    gyro = (w[1] * Iw[2] - w[2] * Iw[1], w[2] * Iw[0] - w[0] * Iw[2], w[0] * Iw[1] - w[1] * Iw[0])
-    v = (I[0] * wd[0] + gyro[0], I[1] * wd[1] + gyro[1], I[2] * wd[2] + gyro[2])
-    return _matTvec(W_matrix(theta, phi), v)
+    return _coriolis(trig(theta, phi), eta_dot, model)
 
 
-def body_moments(theta: float, phi: float, tau) -> tuple[float, float, float]:
-    """Moments about the body axes for generalized forces tau: M = W^-T tau."""
-    sth, cth, sph, cph = math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi)
+def _body_moments(tr, tau):
+    sth, cth, sph, cph = tr
     t_psi, t_theta, t_phi = tau
     return (sth / cph * t_psi - sph * sth / cph * t_theta - cth * t_phi,
             -t_theta,
             cth / cph * t_psi - sph * cth / cph * t_theta + sth * t_phi)
+
+
+def body_moments(theta: float, phi: float, tau) -> tuple[float, float, float]:
+    """Moments about the body axes for generalized forces tau: M = W^-T tau."""
+    return _body_moments(trig(theta, phi), tau)
+
+
+def input_change(tr, eta_dot, tau_tilde, model: Model):
+    """(15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~."""
+    J = _J(tr, model)
+    Ce = _coriolis(tr, eta_dot, model)
+    t0, t1, t2 = tau_tilde
+    return (Ce[0] + J[0][0] * t0 + J[0][1] * t1 + J[0][2] * t2,
+            Ce[1] + J[1][0] * t0 + J[1][1] * t1 + J[1][2] * t2,
+            Ce[2] + J[2][0] * t0 + J[2][1] * t1 + J[2][2] * t2)
+
+
+def _thrusts(u, M, k, l, c, sr, sy):
+    a = 0.5 * (u + sy * M[2] / c)
+    bb = 0.5 * (u - sy * M[2] / c)
+    return (0.5 * (a + sr * M[0] / l), 0.5 * (bb - sr * M[1] / l),
+            0.5 * (a - sr * M[0] / l), 0.5 * (bb + sr * M[1] / l))
+
+
+def _fits(f, lo, hi):
+    lo, hi = lo - 1e-12, hi + 1e-12
+    return lo <= f[0] <= hi and lo <= f[1] <= hi and lo <= f[2] <= hi and lo <= f[3] <= hi
+
+
+def _largest_share(make, lo_f, hi_f):
+    # the largest share in [0, 1] whose thrusts fit (they fit at 0; monotone in between)
+    lo, hi = 0.0, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _fits(make(mid), lo_f, hi_f) else (lo, mid)
+    return make(lo)
 
 
 def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[list[float], int]:
@@ -154,37 +206,22 @@ def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[lis
     Thrusts are bounded by [k w_min^2, k w_max^2]. When the demand does not fit, the yaw
     moment gives way first, then roll and pitch together; the total thrust is kept as long
     as it fits at all. Returns the speeds and a flag: 0 fitted, 1 yaw reduced, 2 roll/pitch
-    reduced too, 3 thrust clipped.
+    reduced (and yaw dropped).
     """
     k, l, c = model.k, model.l, model.b / model.k
     f_lo, f_hi = k * model.w_min**2, k * model.w_max**2
     u = min(max(u, 4 * f_lo), 4 * f_hi)
     flag = 0
-
-    def thrusts(sr: float, sy: float):
-        a = 0.5 * (u + sy * M[2] / c)
-        bb = 0.5 * (u - sy * M[2] / c)
-        return (0.5 * (a + sr * M[0] / l), 0.5 * (bb - sr * M[1] / l),
-                0.5 * (a - sr * M[0] / l), 0.5 * (bb + sr * M[1] / l))
-
-    def fits(f):
-        return all(f_lo - 1e-12 <= x <= f_hi + 1e-12 for x in f)
-
-    def largest_share(make):
-        # the largest share in [0, 1] whose thrusts fit (they fit at 0; monotone in between)
-        lo, hi = 0.0, 1.0
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if fits(make(mid)) else (lo, mid)
-        return make(lo)
-
-    f = thrusts(1.0, 1.0)
-    if not fits(f):
-        if fits(thrusts(1.0, 0.0)):
-            flag, f = 1, largest_share(lambda sy: thrusts(1.0, sy))
+    f = _thrusts(u, M, k, l, c, 1.0, 1.0)
+    if not _fits(f, f_lo, f_hi):
+        if _fits(_thrusts(u, M, k, l, c, 1.0, 0.0), f_lo, f_hi):
+            flag = 1
+            f = _largest_share(lambda sy: _thrusts(u, M, k, l, c, 1.0, sy), f_lo, f_hi)
         else:
-            flag, f = 2, largest_share(lambda sr: thrusts(sr, 0.0))
-    w = [math.sqrt(min(max(x, f_lo), f_hi) / k) for x in f]
+            flag = 2
+            f = _largest_share(lambda sr: _thrusts(u, M, k, l, c, sr, 0.0), f_lo, f_hi)
+    sq = math.sqrt
+    w = [sq(min(max(x, f_lo), f_hi) / k) for x in f]
     return w, flag
 
 
@@ -294,13 +331,9 @@ class ControllerUnit:
             tau_phi = manual.roll
 
         # (15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~, then to the body axes, (7)
-        eta_dot = (psid, thetad, phid)
-        tt = (tau_psi, tau_theta, tau_phi)
-        J = J_matrix(theta, phi, model)
-        Ce = coriolis(theta, phi, eta_dot, model)
-        tau = tuple(Ce[i] + J[i][0] * tt[0] + J[i][1] * tt[1] + J[i][2] * tt[2]
-                    for i in range(3))
-        w, limited = allocate(u, body_moments(theta, phi, tau), model)
+        tr = (math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi))
+        tau = input_change(tr, (psid, thetad, phid), (tau_psi, tau_theta, tau_phi), model)
+        w, limited = allocate(u, _body_moments(tr, tau), model)
 
         o = self.outputs
         o[0:4] = w

@@ -269,6 +269,11 @@ class Scenario(_Strict):
         p = self.plant.fmu_params()
         p.update({"x0": i.x, "y0": i.y, "z0": i.z, "psi0": i.psi, "theta0": i.theta,
                   "phi0": i.phi, "solver_step": float(self.simulation.T) / self.plant.substeps})
+        if i.z > 0:
+            # a vehicle that starts in the air is flying: its motors turn at its hover speed
+            d = Model()
+            m, g, k = p["m"], p.get("g", d.g), p.get("k", d.k)
+            p["w_init"] = math.sqrt(m * g / (4 * k))
         return p
 
     def build(self, fmu=None):

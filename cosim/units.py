@@ -189,6 +189,8 @@ class DisturbanceUnit:
 
 def check_finite(unit, t: float) -> None:
     """Raise UnitFailure if any output of the unit is NaN or infinite."""
+    if math.isfinite(sum(unit.outputs)):  # NaN and inf propagate through the sum
+        return
     for name, v in zip(unit.OUTPUTS, unit.outputs, strict=True):
         if not math.isfinite(v):
             raise UnitFailure(unit.name, t, f"output {name} is {v}", name)
