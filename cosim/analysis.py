@@ -373,36 +373,51 @@ def _none_if_inf(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _closed_loop_stable(L: control.StateSpace, k: float) -> bool:
-    """Whether u = -k y closes L into a stable loop (eigenvalues of the state matrix)."""
+_GAIN_RANGE = 1e6  # gain factors beyond [1/_GAIN_RANGE, _GAIN_RANGE] count as no margin
+
+
+def _closed_loop_eigs(L: control.StateSpace, k: float) -> np.ndarray:
+    """Eigenvalues of L closed by u = -k y."""
     A, B, C, D = (np.asarray(M, dtype=float) for M in (L.A, L.B, L.C, L.D))
-    Acl = A - k * B @ np.linalg.solve(np.eye(D.shape[0]) + k * D, C)
-    ev = np.linalg.eigvals(Acl)
-    if L.isdtime(strict=True):
-        return bool(np.max(np.abs(ev)) < 1.0)
-    return bool(np.max(ev.real) < 0.0)
+    return np.linalg.eigvals(A - k * B @ np.linalg.solve(np.eye(D.shape[0]) + k * D, C))
 
 
-def _confirm_gain(L: control.StateSpace, k: float, spread: float = 1.1) -> float | None:
-    """The loop gain near k at which the closed loop changes stability, by bisection on the
-    closed loop's eigenvalues; None if it does not change within [k/spread, k*spread]
-    (a spurious crossing, e.g. one that the polynomial method finds at w ~ 0)."""
+def _boundary_distance(L: control.StateSpace, ev: np.ndarray) -> np.ndarray:
+    """Signed distance of eigenvalues to the stability boundary (> 0: unstable side)."""
+    return np.abs(ev) - 1.0 if L.isdtime(strict=True) else ev.real
+
+
+def _stable(L: control.StateSpace, k: float) -> bool:
+    return bool(np.max(_boundary_distance(L, _closed_loop_eigs(L, k))) < 0.0)
+
+
+def _confirm_gain(L: control.StateSpace, k: float,
+                  spread: float = 1.05) -> tuple[float, float] | None:
+    """The loop gain near k at which the closed loop changes stability, found by bisection
+    on the closed loop's eigenvalues, and the frequency of the eigenvalue that then sits on
+    the stability boundary; None if stability does not change in [k/spread, k*spread]
+    (a crossing that is not one, or a touch)."""
     lo, hi = k / spread, k * spread
-    s_lo = _closed_loop_stable(L, lo)
-    if s_lo == _closed_loop_stable(L, hi):
+    s_lo = _stable(L, lo)
+    if s_lo == _stable(L, hi):
         return None
-    for _ in range(80):
+    for _ in range(100):
         mid = math.sqrt(lo * hi)
-        if _closed_loop_stable(L, mid) == s_lo:
+        if _stable(L, mid) == s_lo:
             lo = mid
         else:
             hi = mid
         if hi / lo - 1.0 < 1e-13:
             break
-    return math.sqrt(lo * hi)
+    k = math.sqrt(lo * hi)
+    ev = _closed_loop_eigs(L, k)
+    e = ev[np.argmin(np.abs(_boundary_distance(L, ev)))]
+    w = abs(np.angle(e)) / float(L.dt) if L.isdtime(strict=True) else abs(e.imag)
+    return k, float(w)
 
 
 def _freq_eval(L: control.StateSpace) -> Callable[[float], complex]:
+    """w -> L(jw) or L(exp(jwT)), from the state-space model."""
     if L.isdtime(strict=True):
         T = float(L.dt)
         return lambda w: complex(L(np.exp(1j * w * T)))
@@ -410,12 +425,12 @@ def _freq_eval(L: control.StateSpace) -> Callable[[float], complex]:
 
 
 def _refine_crossover(f: Callable[[float], complex], w: float) -> float:
-    """|L(w)| = 1 near the candidate w, by bisection on log|L| (monotone locally)."""
-    lo, hi = w / 1.05, w * 1.05
+    """|L(w)| = 1 near the candidate w, by bisection on log|L|."""
+    lo, hi = w / 1.02, w * 1.02
     g_lo = math.log(abs(f(lo)))
     if g_lo * math.log(abs(f(hi))) > 0:
         return w
-    for _ in range(80):
+    for _ in range(100):
         mid = math.sqrt(lo * hi)
         g = math.log(abs(f(mid)))
         if g * g_lo > 0:
@@ -427,48 +442,63 @@ def _refine_crossover(f: Callable[[float], complex], w: float) -> float:
     return math.sqrt(lo * hi)
 
 
+def _omega_grid(L: control.StateSpace, per_decade: int = 200) -> np.ndarray:
+    """Frequencies for the margins: 1e-6 rad/s up to Nyquist (sampled) or to 1e3 times the
+    fastest closed-loop pole (continuous)."""
+    if L.isdtime(strict=True):
+        w_hi = math.pi / float(L.dt) * (1 - 1e-9)
+    else:
+        w_hi = 1e3 * max(1.0, float(np.max(np.abs(_closed_loop_eigs(L, 1.0)))))
+    w_lo = 1e-6
+    n = int(per_decade * math.log10(w_hi / w_lo)) + 1
+    return np.logspace(math.log10(w_lo), math.log10(w_hi), n)
+
+
 def _loop_margins(L: control.StateSpace) -> dict[str, float | None]:
-    """Margins of L. python-control's ``stability_margins`` (polynomial method) gives the
-    candidate crossings; each gain margin is then confirmed and refined on the closed
-    loop's eigenvalues, each gain crossover refined on the state-space frequency response
-    (the polynomial form of a loop with four poles at z = 1 is ill-conditioned near w = 0
-    and yields spurious crossings there)."""
-    if not np.allclose(np.asarray(L.D), 0.0):
-        raise ValueError("the loop transfer is expected to be strictly proper")
-    _, _, _, wpc_all, wgc_all, wms_all = control.stability_margins(L, returnall=True,
-                                                                    method="poly")
+    """Margins of L (negative feedback). python-control's ``stability_margins`` finds the
+    candidate crossings on the frequency response of the state-space model (sampled on
+    :func:`_omega_grid`); each gain margin is then confirmed and made exact on the closed
+    loop's eigenvalues, each gain crossover refined on the frequency response.
+
+    Its polynomial method is not used: the transfer-function form of a loop with four
+    poles at z = 1 is ill-conditioned (python-control 0.10.2 then misplaces the discrete
+    roll loop's gain crossover by more than 5 % and misses its lower gain margin).
+    """
     f = _freq_eval(L)
-    wpc_all, wgc_all, wms_all = (np.atleast_1d(np.real(w)) for w in (wpc_all, wgc_all, wms_all))
+    omega = _omega_grid(L)
+    resp = control.frequency_response(L, omega)
+    mag, phase = np.ravel(resp.magnitude), np.degrees(np.ravel(resp.phase))
+    _, _, _, wpc_all, wgc_all, wms_all = control.stability_margins((mag, phase, omega),
+                                                                    returnall=True)
+    candidates = [1.0 / abs(f(float(w))) for w in np.atleast_1d(wpc_all)
+                  if f(float(w)).real < 0]
+    if L.isdtime(strict=True) and complex(L(-1.0)).real < 0:  # at Nyquist, L is real
+        candidates.append(1.0 / abs(complex(L(-1.0))))
     crossings = []
-    for w in wpc_all:
-        if w > 0:
-            Lw = f(w)
-            if Lw.real < 0 and abs(Lw) > 0:
-                k = _confirm_gain(L, 1.0 / abs(Lw))
-                if k is not None:
-                    crossings.append((k, float(w)))
+    for k in candidates:
+        if 1.0 / _GAIN_RANGE < k < _GAIN_RANGE:
+            c = _confirm_gain(L, k)
+            if c is not None:
+                crossings.append(c)
     up = [c for c in crossings if c[0] > 1]
     low = [c for c in crossings if c[0] < 1]
     gm_up, w_up = min(up) if up else (math.inf, math.nan)
     gm_low, w_low = max(low) if low else (0.0, math.nan)
 
     pms = []
-    for w in wgc_all:
-        if w > 0:
-            w = _refine_crossover(f, float(w))
-            pm = math.degrees(np.angle(f(w))) + 180.0  # in (0, 360]
-            pm = pm - 360.0 if pm > 180.0 else pm
-            pms.append((pm, w))
+    for w in np.atleast_1d(wgc_all):
+        w = _refine_crossover(f, float(w))
+        pm = math.degrees(np.angle(f(w))) + 180.0  # in (0, 360]
+        pms.append((pm - 360.0 if pm > 180.0 else pm, w))
     if pms:
         pm, wgc = min(pms)
         dms = [math.radians(p) / w for p, w in pms if p > 0]
-        dm = min(dms) if dms and pm > 0 else 0.0
+        dm = min(dms) if pm > 0 else 0.0
     else:
         pm, wgc, dm = math.inf, math.nan, math.inf
-    # |1 + L| at the candidate extrema and at the high end of the frequency range
-    ends = [complex(L(-1.0))] if L.isdtime(strict=True) else [0j]
-    vals = [f(float(w)) for w in wms_all if w > 0] + ends
-    sm = min(abs(1.0 + v) for v in vals)
+    # |1 + L| at the candidate extrema and at the top of the frequency range
+    top = complex(L(-1.0)) if L.isdtime(strict=True) else complex(L.D[0, 0])
+    sm = min([abs(1.0 + f(float(w))) for w in np.atleast_1d(wms_all)] + [abs(1.0 + top)])
     return {
         "gain_margin": _none_if_inf(gm_up),
         "gain_margin_db": _none_if_inf(20 * math.log10(gm_up)),
@@ -486,11 +516,15 @@ def _loop_margins(L: control.StateSpace) -> dict[str, float | None]:
 def margins(gains: Mapping[str, float], mass: float, T: float = 1 / 14, g: float = 9.81,
             delay_steps: int = 1) -> dict[str, dict[str, dict[str, float | None]]]:
     """Gain and phase margins of each loop broken at the plant input, continuous and
-    sampled (python-control's ``stability_margins``).
+    sampled.
 
     The loop transfers are those of :func:`open_loops`: (25), (26), (61), (66) with the
     sigmas the identity, and for the sampled loops the ZOH plant, the backward differences
-    of (67) and ``delay_steps`` periods of delay.
+    of (67) and ``delay_steps`` periods of delay. python-control's ``stability_margins``
+    finds the crossings on the state-space frequency response (1e-6 rad/s up to Nyquist,
+    or to 1e3 times the fastest closed-loop pole); the gain margins are then made exact on
+    the closed loop's eigenvalues (a crossing that does not change stability is dropped,
+    and so is one beyond a factor 1e6), the gain crossovers by bisection on |L| = 1.
 
     Parameters
     ----------

@@ -101,6 +101,32 @@ def _verify(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _analyze(args: argparse.Namespace) -> int:
+    import json
+
+    scenario = _load(args.scenario, args)
+    if scenario is None:
+        return 2
+    from quadcosim.cosim.analysis import format_report, pole_placement_gains, report
+
+    c = scenario.controller
+    gains = {k: getattr(c, k) for k in ("a_z1", "a_z2", "a_psi1", "a_psi2")}
+    gains.update({f"M_{a}{i}": getattr(c, f"M_{a}{i}") for a in ("theta", "phi")
+                  for i in range(1, 5)})
+    rep = report(gains, c.mass, T=float(scenario.simulation.T), g=c.g)
+    print(format_report(rep))
+    poles = tuple(args.poles)
+    placed = pole_placement_gains(c.mass, altitude_poles=poles, yaw_poles=poles)
+    print(f"\npole placement, double pole at s = {poles[0]:g} (m = {c.mass:g} kg): "
+          + ", ".join(f"{k} = {v:.4g}" for k, v in placed.items())
+          + "   (scenario: " + ", ".join(f"{k} = {gains[k]:.4g}" for k in placed) + ")")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"scenario": scenario.name, "report": rep, "pole_placement": placed},
+                      f, indent=2)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from quadcosim import __version__
 
@@ -141,6 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a key in every scenario (repeatable)")
     v.set_defaults(func=_verify)
+
+    a = sub.add_parser("analyze", help="linearised loops of a scenario (python-control): "
+                                       "poles, discrete loop at T, margins, SI gains")
+    a.add_argument("scenario", help="a scenario file (TOML)")
+    a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
+    a.add_argument("--poles", type=float, nargs=2, default=(-2.0, -2.0), metavar="P",
+                   help="poles for the altitude and yaw pole placement (default -2 -2)")
+    a.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    a.set_defaults(func=_analyze)
     return p
 
 
