@@ -32,20 +32,31 @@ class Gains:
     M_theta: tuple[float, float, float, float] = (2.0, 1.0, 0.2, 0.1)
     M_phi: tuple[float, float, float, float] = (2.0, 1.0, 0.2, 0.1)
 
-    def check(self) -> None:
-        """Raise ValueError unless M1 >= 2 M2 >= 4 M3 >= 8 M4 > 0, (42), (47), (54)."""
-        for name, M in (("theta", self.M_theta), ("phi", self.M_phi)):
-            if any(not (m > 0 and math.isfinite(m)) for m in M):
-                raise ValueError(f"M_{name}1..4 must be positive and finite, got {list(M)}")
-            for i, eq in ((0, "(42)"), (1, "(47)"), (2, "(54)")):
-                if M[i] < 2 * M[i + 1]:
-                    raise ValueError(
-                        f"M_{name}{i + 1} = {M[i]:g} must be >= 2 M_{name}{i + 2} = "
-                        f"{2 * M[i + 1]:g}, {eq}")
+    def problems(self) -> list[tuple[str, str]]:
+        """Every broken condition, as (gain name, message): M1 >= 2 M2 >= 4 M3 >= 8 M4 > 0,
+        (42), (47), (54), and positive, finite gains."""
+        out = []
         for name in ("a_z1", "a_z2", "a_psi1", "a_psi2"):
             v = getattr(self, name)
             if not (v > 0 and math.isfinite(v)):
-                raise ValueError(f"{name} must be positive and finite, got {v}")
+                out.append((name, f"{name} must be positive and finite, got {v}"))
+        for name, M in (("theta", self.M_theta), ("phi", self.M_phi)):
+            if any(not (m > 0 and math.isfinite(m)) for m in M):
+                out.append((f"M_{name}1", f"M_{name}1..4 must be positive and finite, got "
+                                          f"{list(M)}"))
+                continue
+            for i, eq in ((0, "(42)"), (1, "(47)"), (2, "(54)")):
+                if M[i] < 2 * M[i + 1]:
+                    out.append((f"M_{name}{i + 1}",
+                                f"M_{name}{i + 1} = {M[i]:g} must be >= 2 M_{name}{i + 2} = "
+                                f"{2 * M[i + 1]:g}, {eq}"))
+        return out
+
+    def check(self) -> None:
+        """Raise ValueError with the first of :meth:`problems`, if any."""
+        found = self.problems()
+        if found:
+            raise ValueError(found[0][1])
 
 
 @dataclass(frozen=True)
@@ -255,6 +266,7 @@ class ControllerUnit:
     manual: ManualInputs = field(default_factory=ManualInputs)
     name: str = "controller"
     min_tilt_cos: float = 0.5
+    armed: bool = True  # disarmed: the motors are commanded to stop
 
     INPUTS = ("x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref", "psi_ref",
               "vx_ref", "vy_ref", "vz_ref")
@@ -281,7 +293,7 @@ class ControllerUnit:
         in the air."""
         self._prev = None
         hover = math.sqrt(self.model.m * self.model.g / (4 * self.model.k))
-        self.outputs[:4] = [min(hover, self.model.w_max)] * 4
+        self.outputs[:4] = [min(hover, self.model.w_max) if self.armed else 0.0] * 4
 
     def set_gains(self, gains: Gains) -> None:
         gains.check()
@@ -336,7 +348,7 @@ class ControllerUnit:
         w, limited = allocate(u, _body_moments(tr, tau), model)
 
         o = self.outputs
-        o[0:4] = w
+        o[0:4] = w if self.armed else (0.0, 0.0, 0.0, 0.0)
         o[4:8] = (u, tau_psi, tau_theta, tau_phi)
         o[8:14] = (xd, yd, zd, psid, thetad, phid)
         ct, cp = self._chain_t, self._chain_p

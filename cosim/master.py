@@ -88,6 +88,10 @@ class Master:
                 raise ValueError(f"two units are named {u.name!r}")
             self.by_name[u.name] = u
         self.T = float(self.step)
+        if isinstance(self.step, Fraction):
+            self._num, self._den = self.step.numerator, self.step.denominator
+        else:
+            self._num, self._den = 0, 0
         if not (self.T > 0 and math.isfinite(self.T)):
             raise ValueError(f"the communication step must be positive, got {self.step}")
         if self.realtime is not None and not self.realtime > 0:
@@ -150,9 +154,9 @@ class Master:
             du.inputs[di] = su.outputs[si]
 
     def time_of(self, k: int) -> float:
-        """t_k = t0 + k T, from the integer k (no accumulated float step)."""
-        return self.t0 + float(k * self.step) if isinstance(self.step, Fraction) \
-            else self.t0 + k * self.T
+        """t_k = t0 + k T, from the integer k (no accumulated float step); for a Fraction
+        T = num/den, k num / den is one correctly rounded division."""
+        return self.t0 + k * self._num / self._den if self._den else self.t0 + k * self.T
 
     def value(self, ref: str) -> float:
         """Current value of "unit.output" (or "unit.input")."""
@@ -172,10 +176,10 @@ class Master:
         self._stop_requested = reason
 
     def _exchange(self, k: int, t: float) -> None:
-        while True:
+        while not self.commands.empty():
             try:
                 cmd = self.commands.get_nowait()
-            except queue.Empty:
+            except queue.Empty:  # pragma: no cover - a single consumer
                 break
             cmd(self)
         for u in self.feedthrough_order:

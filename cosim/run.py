@@ -42,7 +42,6 @@ class Recorder(Observer):
         self.flush_every = flush_every
         self.data: dict[str, list[float]] = {"time": [], **{c: [] for c in columns}}
         self._file = None
-        self._writer = None
         self._ports = None
 
     def on_start(self, master: Master) -> None:
@@ -54,8 +53,7 @@ class Recorder(Observer):
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
-            self._writer = csv.writer(self._file)
-            self._writer.writerow(["time", *self.columns])
+            csv.writer(self._file).writerow(["time", *self.columns])
             self._file.flush()
 
     def on_step(self, master: Master, k: int, t: float) -> None:
@@ -63,10 +61,12 @@ class Recorder(Observer):
         self.data["time"].append(t)
         for name, v in zip(self.columns, row, strict=True):
             self.data[name].append(v)
-        if self._writer is not None:
-            self._writer.writerow([repr(t), *map(repr, row)])
+        f = self._file
+        if f is not None:
+            # numbers only (repr round-trips floats exactly): no quoting needed
+            f.write(repr(t) + "," + ",".join(map(repr, row)) + "\n")
             if k % self.flush_every == 0:
-                self._file.flush()
+                f.flush()
 
     def on_stop(self, master: Master, result: RunResult) -> None:
         if self._file is not None:
@@ -189,6 +189,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     units, connections = scenario.build(fmu=fmu)
     T = scenario.simulation.T
     out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(out / "results.csv" if out else None,
                         flush_every=1 if realtime else 50)
     obs: list[Observer] = [recorder, *(observers or [])]

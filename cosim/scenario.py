@@ -14,9 +14,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from quadcosim.fmu.variables import REALS as FMU_REALS
+
 from .controller import AXES, ControllerUnit, Gains, ManualInputs, Model
 from .reference import Circle, Hold, Line, Waypoints
 from .units import DisturbanceUnit, Gust, PlantUnit, ReferenceUnit, SensorUnit
+
+_FMU_BOUNDS = {v.name: (v.min, v.max) for v in FMU_REALS if v.causality == "parameter"}
+_FMU_START = {v.name: v.start for v in FMU_REALS if v.causality == "parameter"}
 
 #: Altitude and yaw gains by pole placement on the linearised loops (29), (30): a double
 #: pole at s = -2 for m z_ddot = r1 gives a_z1 = 4 m, a_z2 = 4 m; for psi_ddot = tau~_psi,
@@ -142,6 +147,24 @@ class PlantSection(_Strict):
     g: NonNegative | None = None
     substeps: Annotated[int, Field(ge=1, le=100000)] = 100
 
+    @model_validator(mode="after")
+    def _fmu_bounds(self):
+        """The FMU's own bounds (fmu/variables.py), so that a run never starts with a
+        value the plant would refuse."""
+        problems = []
+        for name, v in self.fmu_params().items():
+            lo, hi = _FMU_BOUNDS[name]
+            if not lo <= v <= hi:
+                key = "mass" if name == "m" else name
+                problems.append(f"{key} = {v:g} is outside the plant's [{lo:g}, {hi:g}]")
+        w_min = self.w_min if self.w_min is not None else _FMU_START["w_min"]
+        w_max = self.w_max if self.w_max is not None else _FMU_START["w_max"]
+        if w_min > w_max:
+            problems.append(f"w_min = {w_min:g} must be <= w_max = {w_max:g}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
     def fmu_params(self) -> dict[str, float]:
         p = {"m": self.mass}
         for name in ("Ixx", "Iyy", "Izz", "l", "k", "b", "tau_motor", "w_min", "w_max", "g"):
@@ -193,8 +216,9 @@ class ControllerSection(_Strict):
     manual: ManualSection = ManualSection()
 
     @model_validator(mode="after")
-    def _inequalities(self):
-        self.gains().check()
+    def _motor_limits(self):
+        if self.w_min > self.w_max:
+            raise ValueError(f"w_min = {self.w_min:g} must be <= w_max = {self.w_max:g}")
         return self
 
     def gains(self) -> Gains:
@@ -371,9 +395,16 @@ def load(path: str | Path, overrides: list[str] | None = None,
     path = Path(path)
     source = str(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ScenarioError([f"{source}: no such file"]) from None
+    except IsADirectoryError:
+        raise ScenarioError([f"{source}: is a folder, not a scenario file"]) from None
+    except OSError as e:
+        raise ScenarioError([f"{source}: cannot be read: {e.strerror or e}"]) from None
+    except UnicodeDecodeError as e:
+        raise ScenarioError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start})"]) \
+            from None
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError([f"{source}: not valid TOML: {e}"]) from None
     for text in overrides or ():
@@ -382,9 +413,14 @@ def load(path: str | Path, overrides: list[str] | None = None,
         _set_dotted(data, "simulation.stop_time", stop_time)
     data.setdefault("name", path.stem)
     try:
-        return Scenario.model_validate(data)
+        scenario = Scenario.model_validate(data)
     except ValidationError as e:
         raise ScenarioError(_format_errors(source, e)) from None
+    problems = scenario.controller.gains().problems()
+    if problems:
+        raise ScenarioError([f"{source}: key 'controller.{key}': {msg}"
+                             for key, msg in problems])
+    return scenario
 
 
 def finite(x: float) -> bool:

@@ -52,16 +52,17 @@ class PlantUnit:
         try:
             self.plant = Plant(self.params, fmu=self.fmu, instance_name=self.name,
                                start_time=t0)
-            self.outputs[:] = self.plant.get_vr(self._out_vrs)
+            self._set, self._get = self.plant.io(self._in_vrs, self._out_vrs)
+            self.outputs[:] = self._get()
         except PlantError as e:
             raise UnitFailure(self.name, t0, str(e), _variable_in(e)) from e
 
     def do_step(self, k: int, t: float, h: float) -> None:
         p = self.plant
         try:
-            p.set_vr(self._in_vrs, self.inputs)
+            self._set(self.inputs)
             p.step_to(t + h)
-            self.outputs[:] = p.get_vr(self._out_vrs)
+            self.outputs[:] = self._get()
         except PlantError as e:
             raise UnitFailure(self.name, t, str(e), _variable_in(e)) from e
 

@@ -152,6 +152,29 @@ class Plant:
         """Set Real variables by value reference (resolve once with :func:`resolve`)."""
         self._call("fmi2SetReal", self._slave.setReal, vrs, values)
 
+    def io(self, set_vrs: Sequence[int], get_vrs: Sequence[int]):
+        """(setter, getter) over prebuilt ctypes arrays, for a hot loop:
+        ``setter(values)`` sets the Reals of set_vrs, ``getter()`` returns those of
+        get_vrs as a list."""
+        from fmpy.fmi2 import fmi2Real, fmi2ValueReference
+
+        s_vr = (fmi2ValueReference * len(set_vrs))(*set_vrs)
+        s_val = (fmi2Real * len(set_vrs))()
+        g_vr = (fmi2ValueReference * len(get_vrs))(*get_vrs)
+        g_val = (fmi2Real * len(get_vrs))()
+        ns, ng = len(set_vrs), len(get_vrs)
+        slave = self._slave
+
+        def setter(values):
+            s_val[:] = values
+            self._call("fmi2SetReal", slave.fmi2SetReal, slave.component, s_vr, ns, s_val)
+
+        def getter():
+            self._call("fmi2GetReal", slave.fmi2GetReal, slave.component, g_vr, ng, g_val)
+            return g_val[:]
+
+        return setter, getter
+
     def set_inputs(self, motors: Sequence[float]) -> None:
         """Set the four motor speed commands w1_cmd..w4_cmd [rad/s]."""
         self._call("fmi2SetReal", self._slave.setReal, self._motor_vrs, list(motors))

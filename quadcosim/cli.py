@@ -50,9 +50,17 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     out = args.out or f"results/{scenario.name}"
     realtime = args.realtime
+    observers = []
+    if args.mavlink:
+        from pathlib import Path
+
+        from quadcosim.mavlink_bridge.bridge import MavlinkBridge
+
+        observers.append(MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog",
+                                       armed=True, take_reference=False))
     output = run_scenario(scenario, out, realtime=realtime,
                           progress=False if args.no_progress else None,
-                          figures=not args.no_figures)
+                          figures=not args.no_figures, observers=observers)
     r, s = output.result, output.summary
     print(f"{scenario.name}: {r.status} at t = {r.t_end:.3f} s ({r.steps} steps, "
           f"{r.wall_time:.2f} s wall, real-time factor {r.realtime_factor:.1f}"
@@ -65,6 +73,42 @@ def _run(args: argparse.Namespace) -> int:
     for f in output.files:
         print(f"  wrote {f}")
     return {"completed": 0, "failed": 1}.get(r.status, 130)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from quadcosim.mavlink_bridge.serve import DEFAULT_URLS, parse_home, serve_scenario
+
+    scenario = _load(args.scenario, args)
+    if scenario is None:
+        return 2
+    try:
+        home = parse_home(args.home)
+    except ValueError as e:
+        print(f"quadcosim: {e}", file=sys.stderr)
+        return 2
+    key = None
+    if args.signing_key:
+        import hashlib
+
+        try:
+            raw = open(args.signing_key, "rb").read().strip()
+        except OSError as e:
+            print(f"quadcosim: --signing-key: {e}", file=sys.stderr)
+            return 2
+        key = raw if len(raw) == 32 else hashlib.sha256(raw).digest()
+    urls = args.mavlink or DEFAULT_URLS
+    out = args.out or f"results/{scenario.name}-serve"
+    print(f"serving {scenario.name} on {', '.join(urls)} (Ctrl-C to stop)", flush=True)
+    result, summary, bridge = serve_scenario(
+        scenario, urls, home=home, autopilot=args.autopilot, out_dir=out,
+        realtime=args.realtime, signing_key=key, stop_after=args.duration)
+    print(f"stopped at t = {result.t_end:.2f} s: {result.reason or result.status}; "
+          f"real-time factor {result.realtime_factor:.3f}, "
+          f"{result.deadline_misses} deadline misses; results in {out}")
+    if result.status == "failed":
+        print(f"quadcosim: {result.reason}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _verify(args: argparse.Namespace) -> int:
@@ -84,6 +128,15 @@ def _verify(args: argparse.Namespace) -> int:
             bad = True
         else:
             scenarios.append(s)
+    if not paths:
+        print("quadcosim: verify: no scenario files in " + ", ".join(args.scenarios),
+              file=sys.stderr)
+        return 2
+    names = [s.name for s in scenarios]
+    for name in sorted({n for n in names if names.count(n) > 1}):
+        print(f"quadcosim: verify: two scenarios are named {name!r} (the reports are keyed "
+              "by name)", file=sys.stderr)
+        bad = True
     if bad:
         return 2
     checks, times = [], {}
@@ -157,7 +210,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pace to wall-clock time (times FACTOR, default 1)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="skip fig4.png and fig5.png")
+    r.add_argument("--mavlink", action="append", metavar="URL",
+                   help="also stream the run on MAVLink (pymavlink connection string, "
+                        "e.g. udpout:127.0.0.1:14550; repeatable)")
     r.set_defaults(func=_run)
+
+    sv = sub.add_parser("serve", help="the scenario's vehicle live on MAVLink, in real time, "
+                                      "until Ctrl-C")
+    sv.add_argument("scenario", help="a scenario file (TOML)")
+    sv.add_argument("--mavlink", action="append", metavar="URL",
+                    help="pymavlink connection string (repeatable); default "
+                         "udpout:127.0.0.1:14550 (where QGroundControl listens)")
+    sv.add_argument("--home", metavar="LAT,LON,ALT", help="home position (default "
+                    "49.4017,2.7956,0)")
+    sv.add_argument("--autopilot", choices=("px4", "generic"), default="px4",
+                    help="the dialect the vehicle speaks (default px4)")
+    sv.add_argument("--signing-key", metavar="FILE",
+                    help="MAVLink 2 signing: a 32-byte key, or any text whose SHA-256 is used")
+    sv.add_argument("--realtime", type=float, default=1.0, metavar="FACTOR",
+                    help="real-time factor (default 1)")
+    sv.add_argument("--duration", type=float, metavar="S",
+                    help="stop after S wall-clock seconds")
+    sv.add_argument("--out", metavar="DIR", help="folder for results.csv and the .tlog")
+    sv.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
+    sv.set_defaults(func=_serve)
 
     v = sub.add_parser("verify", help="check scenarios' [expect] criteria (exit 1 on failure)")
     v.add_argument("scenarios", nargs="+", metavar="SCENARIO",

@@ -1,0 +1,393 @@
+#!/usr/bin/env python
+"""Cost of the closed loop (plant FMU + sensor + reference + disturbance + controller +
+master exchange) against the bare Quadrotor FMU loop, all through fmpy, in one process.
+
+Measured, each repeat interleaved with the others, best and median over the repeats:
+
+1. real-time factor of scenarios/hover.toml run as fast as possible for --stop-time
+   simulated seconds: a :class:`Master` without observers, and ``run_scenario`` with its
+   recorder writing results.csv to a temporary folder (no figures, no progress bar). Both
+   include the one-off setup (the master's wall time starts before the units' setup);
+   garbage collection is left on, as in a real run.
+2. microseconds per communication step (T = 1/14 s, 100 RK4 sub-steps) of the closed loop
+   as a marginal cost: (wall time of a 2N-step run - wall time of an N-step run) / N, so
+   that the setup does not count (best: from the best run of each length; median: from
+   the medians); and of the bare fmpy loop of bench_fmu_step.py (set 4 inputs, doStep,
+   get 12 outputs through :class:`quadcosim.fmu.plant.Plant`, after warm-up). Target:
+   the co-simulation adds at most the plant's own stepping, i.e. closed / bare <= 2
+   (verdict on the ratio of the bests). Garbage collection is off during these runs, as
+   in bench_fmu_step.py. The machine's other load shows most in the difference of two
+   runs: compare the best and the median, and the breakdown's sum (section 4).
+3. the one-off setup: ``PlantUnit.setup`` (FMU instantiation and initialization, as a run
+   does it), two of its parts, and the scenario's load + build.
+4. where a closed-loop step goes: a copy of ``Master.run``'s loop with
+   ``time.perf_counter_ns`` around each call (``PlantUnit.do_step`` spelled out as its
+   three calls), averaged over N steps in hover, after the lift-off.
+
+    python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import importlib.util
+import math
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from quadcosim.cosim.master import Master
+from quadcosim.cosim.run import Recorder, run_scenario
+from quadcosim.cosim.scenario import Scenario, load
+from quadcosim.cosim.units import check_finite
+from quadcosim.fmu import build_fmu
+from quadcosim.fmu.plant import unpacked
+
+HERE = Path(__file__).resolve().parent
+SCENARIO = HERE.parent / "scenarios" / "hover.toml"
+HOVER_AFTER = 20.0  # [s] the breakdown starts here: past lift-off and settling (15 s)
+
+
+def _import_bench_fmu_step():
+    """bench_fmu_step.py is a script, not a module of a package: load it by its path."""
+    spec = importlib.util.spec_from_file_location("bench_fmu_step",
+                                                  HERE / "bench_fmu_step.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+fmu_step = _import_bench_fmu_step()
+
+
+# ---- 1. real-time factor -------------------------------------------------------------------
+
+def rtf_master(scenario: Scenario) -> float:
+    """Real-time factor of the scenario through a bare Master (no observer)."""
+    T = scenario.simulation.T
+    units, connections = scenario.build()
+    master = Master(units, connections, step=T)
+    result = master.run(scenario.simulation.n_steps, script=scenario.script_runner(T))
+    _check(result, master, "Master")
+    return result.realtime_factor
+
+
+def rtf_recorder(scenario: Scenario, out_dir: Path) -> tuple[float, float]:
+    """(real-time factor of the run, real-time factor end to end: build, run, summary)."""
+    t0 = time.perf_counter()
+    out = run_scenario(scenario, out_dir, progress=False, figures=False)
+    wall = time.perf_counter() - t0
+    if out.result.status != "completed":
+        raise RuntimeError(f"run_scenario: {out.result.status}: {out.result.reason}")
+    rows = len(out.data["time"])
+    if rows != scenario.simulation.n_steps + 1 or not (out_dir / "results.csv").stat().st_size:
+        raise RuntimeError(f"run_scenario recorded {rows} rows")
+    return out.result.realtime_factor, out.result.t_end / wall
+
+
+def _check(result, master: Master, what: str) -> None:
+    if result.status != "completed":
+        raise RuntimeError(f"{what}: {result.status}: {result.reason}")
+    z = master.value("plant.z")
+    if not (math.isfinite(z) and 0.1 < z < 1.0):
+        raise RuntimeError(f"{what}: the vehicle is not hovering at the end: z = {z}")
+
+
+# ---- 2. closed loop against the bare FMU loop ----------------------------------------------
+
+def closed_loop_wall(scenario: Scenario, n: int) -> float:
+    """Wall time [s] of Master.run(n) on a fresh system (setup included)."""
+    T = scenario.simulation.T
+    units, connections = scenario.build()
+    master = Master(units, connections, step=T)
+    script = scenario.script_runner(T)
+    gc.disable()
+    try:
+        result = master.run(n, script=script)
+    finally:
+        gc.enable()
+    _check(result, master, f"closed loop, {n} steps")
+    return result.wall_time
+
+
+# ---- 3. setup ------------------------------------------------------------------------------
+
+def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
+    """Seconds of the one-off work of a run."""
+    from fmpy import read_model_description
+
+    out = {}
+    t0 = time.perf_counter()
+    scenario = load(scenario_path, stop_time=stop_time)
+    units, _ = scenario.build()
+    out["build"] = time.perf_counter() - t0
+    plant = units[0]
+    t0 = time.perf_counter()
+    plant.setup(0.0)
+    out["setup"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    plant.terminate()
+    out["terminate"] = time.perf_counter() - t0
+    # two parts of Plant.__init__, done again on every instantiation
+    t0 = time.perf_counter()
+    fmu = build_fmu()
+    out["build_fmu"] = time.perf_counter() - t0
+    xml = str(unpacked(fmu) / "modelDescription.xml")
+    t0 = time.perf_counter()
+    read_model_description(xml)
+    out["md"] = time.perf_counter() - t0
+    return out
+
+
+# ---- 4. breakdown --------------------------------------------------------------------------
+
+PARTS = (
+    ("time_of", "Master.time_of(k) (Fraction k T -> float)"),
+    ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} transfers)"),
+    ("plant_set", "plant: Plant.set_vr, {n_in} inputs"),
+    ("plant_step", "plant: Plant.step_to (fmi2DoStep)"),
+    ("plant_get", "plant: Plant.get_vr, {n_out} outputs"),
+    ("controller", "ControllerUnit.do_step"),
+    ("check", "check_finite, plant + controller"),
+    ("recorder", "Recorder.on_step, writing results.csv"),
+)
+NO_RECORDER = tuple(key for key, _ in PARTS if key != "recorder")
+
+
+def timer_overhead_ns(n: int = 200_000) -> float:
+    """Mean ns between two consecutive perf_counter_ns() calls (what each timed part
+    carries on top of its own cost)."""
+    ns = time.perf_counter_ns
+    best = math.inf
+    for _ in range(3):
+        t0 = ns()
+        for _ in range(n):
+            ns()
+        best = min(best, (ns() - t0) / n)
+    return best
+
+
+def _no_observer(master, k, t) -> None:
+    pass
+
+
+def breakdown(scenario: Scenario, n: int,
+              out_dir: Path | None) -> tuple[dict[str, float], dict]:
+    """ns per step of each part of the closed loop, over n steps from HOVER_AFTER on.
+
+    A copy of Master.run's loop (no script, no queued commands; as observer a Recorder
+    writing to out_dir as run_scenario sets it up, or with out_dir None an empty call),
+    with PlantUnit.do_step written out as its three calls (without its try/except, which
+    costs nothing when nothing is raised).
+    """
+    T = scenario.simulation.T
+    units, connections = scenario.build()
+    master = Master(units, connections, step=T)
+    plant, controller = master.by_name["plant"], master.by_name["controller"]
+    if master.stepped != [plant, controller] or scenario.script_runner(T) is not None:
+        raise RuntimeError("the breakdown's copy of the loop no longer matches the system")
+    recorder = Recorder(out_dir / "results.csv", flush_every=50) if out_dir else None
+    observe = recorder.on_step if recorder else _no_observer
+    info = {"n_ft": len(master.feedthrough_order), "n_c": len(master.connections),
+            "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS)}
+    n_warm = int(round(HOVER_AFTER / master.T))
+    acc = dict.fromkeys((key for key, _ in PARTS), 0)
+    ns = time.perf_counter_ns
+    h = master.T
+    for u in units:
+        u.setup(master.t0)
+    if recorder:
+        recorder.on_start(master)
+    pl, in_vrs, out_vrs = plant.plant, plant._in_vrs, plant._out_vrs
+    gc.disable()
+    try:
+        for k in range(n_warm + n):
+            a = ns()
+            t = master.time_of(k)
+            master.k = k
+            b = ns()
+            master._exchange(k, t)
+            c = ns()
+            observe(master, k, t)
+            d = ns()
+            pl.set_vr(in_vrs, plant.inputs)  # PlantUnit.do_step(k, t, h) ...
+            e = ns()
+            pl.step_to(t + h)
+            f = ns()
+            plant.outputs[:] = pl.get_vr(out_vrs)  # ... up to here
+            g = ns()
+            check_finite(plant, t)
+            i = ns()
+            controller.do_step(k, t, h)
+            j = ns()
+            check_finite(controller, t)
+            m = ns()
+            if k >= n_warm:
+                acc["time_of"] += b - a
+                acc["exchange"] += c - b
+                acc["recorder"] += d - c
+                acc["plant_set"] += e - d
+                acc["plant_step"] += f - e
+                acc["plant_get"] += g - f
+                acc["check"] += (i - g) + (m - j)
+                acc["controller"] += j - i
+    finally:
+        gc.enable()
+        if recorder:
+            recorder.on_stop(master, None)
+        for u in reversed(units):
+            u.terminate()
+    z = plant.outputs[plant.OUTPUTS.index("z")]
+    if not (math.isfinite(z) and 0.1 < z < 1.0):
+        raise RuntimeError(f"breakdown: the vehicle is not hovering at the end: z = {z}")
+    return {key: v / n for key, v in acc.items()}, info
+
+
+# ---- report --------------------------------------------------------------------------------
+
+def _bm(xs, *, high: bool = False) -> tuple[float, float]:
+    """(best, median); best is the highest for a real-time factor, else the lowest."""
+    return (max(xs) if high else min(xs)), statistics.median(xs)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--stop-time", type=float, default=60.0,
+                    help="simulated seconds of the real-time-factor runs (default 60)")
+    ap.add_argument("--repeat", type=int, default=5, help="repeats of everything (default 5)")
+    ap.add_argument("--steps", type=int, default=10_000,
+                    help="N: the marginal cost is (run(2N) - run(N)) / N, the bare loop and "
+                         "the breakdown time N steps (default 10000)")
+    ap.add_argument("--scenario", type=Path, default=SCENARIO,
+                    help="scenario file (default scenarios/hover.toml)")
+    args = ap.parse_args(argv)
+    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0:
+        ap.error("--steps, --repeat and --stop-time must be positive")
+
+    fmu = str(build_fmu())
+    scenario = load(args.scenario, stop_time=args.stop_time)
+    cmds = fmu_step.commands(args.steps)
+    n = args.steps
+
+    r: dict[str, list] = {key: [] for key in
+                          ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "bare", "setup",
+                           "parts", "parts_rec")}
+    with tempfile.TemporaryDirectory(prefix="bench_closed_loop-") as tmp:
+        tmp = Path(tmp)
+        for i in range(args.repeat):  # interleaved, so that drifts in clock speed are shared
+            r["setup"].append(setup_costs(args.scenario, args.stop_time))
+            r["bare"].append(fmu_step.fmpy_loop(fmu, cmds, io=True))
+            r["w2n"].append(closed_loop_wall(scenario, 2 * n))
+            r["wn"].append(closed_loop_wall(scenario, n))
+            parts, info = breakdown(scenario, n, None)
+            r["parts"].append(parts)
+            r["parts_rec"].append(breakdown(scenario, n, tmp / f"breakdown-{i}")[0])
+            r["rtf"].append(rtf_master(scenario))
+            rec, e2e = rtf_recorder(scenario, tmp / f"run-{i}")
+            r["rtf_rec"].append(rec)
+            r["rtf_e2e"].append(e2e)
+    timer_ns = timer_overhead_ns()
+
+    print(f"Closed loop of {args.scenario.name} against the bare Quadrotor FMU loop, fmpy, "
+          f"T = 1/14 s, 100 RK4 sub-steps per step")
+    print(f"{args.repeat} repeats, interleaved; N = {n} steps; FMU {fmu}")
+    print(f"Python {platform.python_version()}, fmpy {fmu_step._version('fmpy')}, "
+          f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}")
+
+    # 1
+    print()
+    head = f"{'1. real-time factor, ' + f'{args.stop_time:g} s simulated':<62} " \
+           f"{'best':>9} {'median':>9}"
+    print(head)
+    print("-" * len(head))
+    for key, what in (("rtf", "Master.run, no observer (setup included)"),
+                      ("rtf_rec", "run_scenario, recorder -> results.csv (setup included)"),
+                      ("rtf_e2e", "  same, end to end: build + run + summary.json")):
+        b, m = _bm(r[key], high=True)
+        print(f"{what:<62} {b:>9.0f} {m:>9.0f}")
+
+    # 2
+    print()
+    head = f"{'2. cost of one communication step':<62} {'best us':>9} {'median us':>9}"
+    print(head)
+    print("-" * len(head))
+    # best: (best of the 2N runs - best of the N runs) / N, each best being the run least
+    # disturbed; the best of the per-repeat differences would favour a disturbed N run
+    cb = (min(r["w2n"]) - min(r["wn"])) / n
+    cm = (statistics.median(r["w2n"]) - statistics.median(r["wn"])) / n
+    bb, bm = _bm(r["bare"])
+    print(f"{'closed loop, marginal (run(2N) - run(N)) / N':<62} {cb * 1e6:>9.2f} "
+          f"{cm * 1e6:>9.2f}")
+    print(f"{'bare fmpy loop: set 4 inputs + doStep + get 12 outputs':<62} {bb * 1e6:>9.2f} "
+          f"{bm * 1e6:>9.2f}")
+    print(f"{'co-simulation overhead, closed - bare':<62} {(cb - bb) * 1e6:>9.2f} "
+          f"{(cm - bm) * 1e6:>9.2f}")
+    print("(closed loop: best = best 2N run - best N run, median likewise; a difference of two "
+          "runs,\n it is the figure most sensitive to other load on the machine)")
+    print("-" * len(head))
+    ratio = cb / bb
+    print(f"{'ratio closed / bare: of the bests':<62} {ratio:>9.2f}")
+    print(f"{'ratio closed / bare: of the medians':<62} {cm / bm:>9.2f}")
+    verdict = "PASS" if ratio <= 2.0 else "FAIL"
+    print(f"target: the co-simulation adds at most the plant's own stepping, ratio <= 2 "
+          f"(of the bests): {verdict}")
+
+    # 3
+    print()
+    head = f"{'3. one-off setup':<62} {'best ms':>9} {'median ms':>9}"
+    print(head)
+    print("-" * len(head))
+    for key, what in (("setup", "PlantUnit.setup: FMU instantiation + initialization"),
+                      ("build_fmu", "  of which build_fmu() (cache lookup: source hash)"),
+                      ("md", "  of which fmpy.read_model_description (XML)"),
+                      ("terminate", "PlantUnit.terminate"),
+                      ("build", "scenario load + build (TOML, pydantic, units)")):
+        b, m = _bm([s[key] for s in r["setup"]])
+        print(f"{what:<62} {b * 1e3:>9.2f} {m * 1e3:>9.2f}")
+    print(f"first instantiation in this process (imports, first dlopen): "
+          f"{r['setup'][0]['setup'] * 1e3:.2f} ms")
+
+    # 4
+    print()
+    head = f"{'4. breakdown of a closed-loop step (hover, N steps)':<62} " \
+           f"{'best us':>9} {'median us':>9} {'share':>6}"
+    print(head)
+    print("-" * len(head))
+    med = {key: statistics.median(p[key] for p in r["parts"]) for key, _ in PARTS}
+    total = sum(med[key] for key in NO_RECORDER)
+    for key, what in PARTS:
+        if key == "recorder":
+            continue
+        b = min(p[key] for p in r["parts"])
+        print(f"{what.format(**info):<62} {b / 1e3:>9.2f} {med[key] / 1e3:>9.2f} "
+              f"{100 * med[key] / total:>5.0f}%")
+    print("-" * len(head))
+    plant_parts = ("plant_set", "plant_step", "plant_get")
+    sums = [("plant do_step (set + step + get)", plant_parts),
+            ("exchange + master + checks", ("time_of", "exchange", "check")),
+            ("sum: closed loop without recorder", NO_RECORDER)]
+    for what, keys in sums:
+        b = min(sum(p[k] for k in keys) for p in r["parts"])
+        m = sum(med[k] for k in keys)
+        print(f"{what:<62} {b / 1e3:>9.2f} {m / 1e3:>9.2f} {100 * m / total:>5.0f}%")
+    print(f"{'  timer overhead in the sum: 8 perf_counter_ns intervals, estimated':<62} "
+          f"{8 * timer_ns / 1e3:>9.2f}")
+    print(f"{'  uninstrumented marginal (section 2)':<62} {cb * 1e6:>9.2f} {cm * 1e6:>9.2f}")
+    print()
+    print("The same loop with the recorder writing results.csv (as run_scenario does):")
+    rb, rm = _bm([p["recorder"] for p in r["parts_rec"]])
+    print(f"{PARTS[-1][1]:<62} {rb / 1e3:>9.2f} {rm / 1e3:>9.2f}")
+    ob, om = _bm([sum(p[k] for k in NO_RECORDER) for p in r["parts_rec"]])
+    print(f"{'sum of the other parts, with the recorder in the loop':<62} {ob / 1e3:>9.2f} "
+          f"{om / 1e3:>9.2f}")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
