@@ -1,0 +1,955 @@
+"""The co-simulated rotorcraft as a MAVLink vehicle (system 1, component 1, MAVLink 2,
+common dialect, PX4's conventions).
+
+Three threads share the work:
+
+- a receiver reads every link, drops what is not for this vehicle (counting it) and
+  queues the rest;
+- a sender keeps the heartbeat at 1 Hz of wall-clock time whatever the pacing, and the
+  telemetry streams at their rates (changeable with MAV_CMD_SET_MESSAGE_INTERVAL), from a
+  snapshot of the last communication point;
+- the master's thread handles the queued messages at each communication point
+  (:meth:`MavlinkBridge.on_step`), so that commands, setpoints and parameter changes
+  take effect exactly at communication points, in order.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import queue
+import struct
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from quadcosim.cosim.controller import Gains  # noqa: E402
+from quadcosim.cosim.master import Master, Observer, RunResult  # noqa: E402
+from quadcosim.cosim.reference import Hold, Waypoints  # noqa: E402
+
+from . import frames  # noqa: E402
+from .params import GAIN_KEYS, ParamStore, decode, encode, specs  # noqa: E402
+
+mavlink = mavutil.mavlink
+if mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pragma: no cover - depends on import order
+    raise ImportError("pymavlink was imported for MAVLink 1 before quadcosim set MAVLINK20=1")
+
+SYSTEM_ID, COMPONENT_ID = 1, 1
+
+# PX4 custom modes: custom_mode = main << 16 | sub << 24
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6,
+            "STABILIZED": 7}
+PX4_AUTO = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+#: our flight modes -> PX4 (main, sub)
+MODES = {"manual": (1, 0), "stabilized": (7, 0), "altctl": (2, 0), "posctl": (3, 0),
+         "offboard": (6, 0), "takeoff": (4, 2), "hold": (4, 3), "mission": (4, 4),
+         "land": (4, 6)}
+MODE_BY_PX4 = {v: k for k, v in MODES.items()}
+MANUAL_MODES = {"manual", "stabilized", "altctl"}
+
+#: Telemetry streams: message name -> default interval [s] (0: only on request)
+STREAMS = {
+    "SYS_STATUS": 1.0, "ATTITUDE": 0.1, "ATTITUDE_QUATERNION": 0.1,
+    "LOCAL_POSITION_NED": 0.1, "GLOBAL_POSITION_INT": 0.2, "GPS_RAW_INT": 1.0,
+    "HOME_POSITION": 2.0, "EXTENDED_SYS_STATE": 1.0, "VFR_HUD": 0.25,
+    "BATTERY_STATUS": 1.0, "SERVO_OUTPUT_RAW": 0.5, "NAMED_VALUE_FLOAT": 0.5,
+    "MISSION_CURRENT": 1.0, "AUTOPILOT_VERSION": 0.0,
+}
+STREAM_IDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in STREAMS}
+STREAM_IDS[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = "HEARTBEAT"
+
+CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+
+DEFAULT_HOME = (49.4017, 2.7956, 0.0)  # Compiegne; altitude 0 m, so AMSL = height
+
+
+class TlogWriter:
+    """A .tlog: each message as an 8-byte big-endian microsecond timestamp and its bytes,
+    in both directions (what MAVProxy and QGroundControl replay)."""
+
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(path, "wb")  # noqa: SIM115
+        self._lock = threading.Lock()
+
+    def write(self, buf: bytes) -> None:
+        with self._lock:
+            if self._f is not None:
+                self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._f is not None:
+                self._f.close()
+                self._f = None
+
+
+class Link:
+    """One MAVLink connection (a pymavlink connection string)."""
+
+    def __init__(self, url: str, tlog: TlogWriter | None, signing_key: bytes | None,
+                 counters: Counter):
+        self.url = url
+        self.conn = mavutil.mavlink_connection(url, source_system=SYSTEM_ID,
+                                               source_component=COMPONENT_ID,
+                                               dialect="common", robust_parsing=True,
+                                               autoreconnect=True)
+        self.conn.mav.robust_parsing = True
+        self.lock = threading.Lock()
+        self.tlog = tlog
+        self.counters = counters
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True,
+                                    allow_unsigned_callback=self._allow_unsigned)
+
+    def _allow_unsigned(self, mav, msg_id):
+        self.counters["unsigned_rejected"] += 1
+        return False
+
+    def send(self, msg) -> None:
+        with self.lock:
+            try:
+                self.conn.mav.send(msg)
+            except OSError:  # a client that is gone: keep serving the others
+                self.counters["send_errors"] += 1
+                return
+            if self.tlog is not None:
+                self.tlog.write(msg.get_msgbuf())
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except Exception:  # noqa: S110
+            pass
+
+
+@dataclass
+class Snapshot:
+    """The vehicle at the last communication point (paper's frame, SI)."""
+
+    t: float = 0.0
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    psi: float = 0.0
+    theta: float = 0.0
+    phi: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    p: float = 0.0
+    q: float = 0.0
+    r: float = 0.0
+    w: tuple = (0.0, 0.0, 0.0, 0.0)
+    u: float = 0.0
+    sat_theta: int = 0
+    sat_phi: int = 0
+
+
+class MavlinkBridge(Observer):
+    """Exposes a running co-simulation (controller unit "controller", reference unit
+    "reference", plant unit "plant") as a MAVLink vehicle on one or more links."""
+
+    def __init__(self, urls: list[str], *, home=DEFAULT_HOME, autopilot: str = "px4",
+                 tlog: str | Path | None = None, signing_key: bytes | None = None,
+                 armed: bool = False, take_reference: bool = True):
+        if autopilot not in ("px4", "generic"):
+            raise ValueError(f"autopilot must be 'px4' or 'generic', got {autopilot!r}")
+        self.urls = list(urls)
+        self.home = tuple(home)
+        self.autopilot = (mavlink.MAV_AUTOPILOT_PX4 if autopilot == "px4"
+                          else mavlink.MAV_AUTOPILOT_GENERIC)
+        self.tlog_path = Path(tlog) if tlog else None
+        self.signing_key = signing_key
+        self.take_reference = take_reference  # False: the scenario's reference flies it
+        self.counters: Counter = Counter()
+        self.links: list[Link] = []
+        self.inbox: queue.Queue = queue.Queue(maxsize=20000)
+        self.snapshot = Snapshot()
+        self.intervals = dict(STREAMS)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._start_wall = time.monotonic()
+        # vehicle state (master thread)
+        self.armed = armed
+        self.mode = "hold"
+        self.landed = mavlink.MAV_LANDED_STATE_ON_GROUND
+        self.takeoff_alt: float | None = None
+        self.mission: list = []
+        self.mission_current = 0
+        self.mission_upload: dict | None = None
+        self.manual = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
+        self._ground_since: float | None = None
+        self.statustexts: list[str] = []
+
+    # ---- observer hooks ------------------------------------------------------------
+    def on_start(self, master: Master) -> None:
+        self.master = master
+        self.controller = master.by_name["controller"]
+        self.reference = master.by_name["reference"]
+        self.plant = master.by_name["plant"]
+        c = self.controller
+        gains = {"a_z1": c.gains.a_z1, "a_z2": c.gains.a_z2, "a_psi1": c.gains.a_psi1,
+                 "a_psi2": c.gains.a_psi2,
+                 **{f"M_theta{i + 1}": c.gains.M_theta[i] for i in range(4)},
+                 **{f"M_phi{i + 1}": c.gains.M_phi[i] for i in range(4)}}
+        self.params = ParamStore(specs(_Obj(gains)), _check_gains)
+        self.controller.armed = self.armed
+        tlog = TlogWriter(self.tlog_path) if self.tlog_path else None
+        self.tlog = tlog
+        for url in self.urls:
+            self.links.append(Link(url, tlog, self.signing_key, self.counters))
+        self._update_snapshot(0.0)
+        if self.take_reference:
+            self._hold_here()
+        else:
+            self.landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.snapshot.z > 0.01 else \
+                mavlink.MAV_LANDED_STATE_ON_GROUND
+        for target in (self._receiver, self._sender):
+            th = threading.Thread(target=target, daemon=True, name=target.__name__)
+            th.start()
+            self._threads.append(th)
+        self.statustext("quadcosim vehicle ready", mavlink.MAV_SEVERITY_INFO)
+
+    def on_step(self, master: Master, k: int, t: float) -> None:
+        self._update_snapshot(t)
+        while True:
+            try:
+                link, msg = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            self._handle(link, msg)
+        self._vehicle_logic(t)
+
+    def on_stop(self, master: Master, result: RunResult) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=2.0)
+        for link in self.links:
+            link.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    # ---- threads -------------------------------------------------------------------
+    def _receiver(self) -> None:
+        while not self._stop.is_set():
+            idle = True
+            for link in self.links:
+                for _ in range(2000):  # bounded per pass, so one flooding link cannot starve
+                    try:
+                        msg = link.conn.recv_match(blocking=False)
+                    except Exception:
+                        self.counters["parse_errors"] += 1
+                        continue
+                    if msg is None:
+                        break
+                    idle = False
+                    self._accept(link, msg)
+            if idle:
+                self._stop.wait(0.002)
+
+    def _accept(self, link: Link, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self.counters["bad_data"] += 1
+            return
+        if mtype.startswith("UNKNOWN"):
+            self.counters["unknown_id"] += 1
+            return
+        if msg.get_srcSystem() == SYSTEM_ID and msg.get_srcComponent() == COMPONENT_ID:
+            self.counters["own_echo"] += 1
+            return
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, SYSTEM_ID):
+            self.counters["other_system"] += 1
+            return
+        tcomp = getattr(msg, "target_component", 0)
+        if tcomp not in (0, COMPONENT_ID) and mtype not in ("MANUAL_CONTROL",):
+            self.counters["other_component"] += 1
+            return
+        if link.tlog is not None:
+            link.tlog.write(msg.get_msgbuf())
+        self.counters["received"] += 1
+        try:
+            self.inbox.put_nowait((link, msg))
+        except queue.Full:
+            self.counters["dropped"] += 1
+
+    def _sender(self) -> None:
+        next_hb = time.monotonic()
+        last: dict[str, float] = {}
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                self._broadcast(self._heartbeat())
+                next_hb += 1.0
+                if next_hb < now:
+                    next_hb = now + 1.0
+            for name, interval in list(self.intervals.items()):
+                if interval and interval > 0 and now - last.get(name, -1e9) >= interval:
+                    last[name] = now
+                    for msg in self._telemetry(name):
+                        self._broadcast(msg)
+            self._stop.wait(0.005)
+
+    # ---- sending -------------------------------------------------------------------
+    def _broadcast(self, msg) -> None:
+        for link in self.links:
+            link.send(msg)
+
+    def statustext(self, text: str, severity=mavlink.MAV_SEVERITY_INFO) -> None:
+        self.statustexts.append(text)
+        self._broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
+
+    def _heartbeat(self):
+        main, sub = MODES[self.mode]
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode in MANUAL_MODES:
+            base |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.mode in ("takeoff", "hold", "mission", "land", "offboard", "posctl"):
+            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        if self.mode in ("takeoff", "hold", "mission", "land"):
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+        state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base, (main << 16) | (sub << 24),
+            state, 3)
+
+    def _time_boot_ms(self) -> int:
+        return int((time.monotonic() - self._start_wall) * 1000) & 0xFFFFFFFF
+
+    def _telemetry(self, name: str) -> list:
+        s = self.snapshot
+        tb = self._time_boot_ms()
+        n, e, d = frames.ned_from_paper(s.x, s.y, s.z)
+        vn, ve, vd = frames.ned_from_paper(s.vx, s.vy, s.vz)
+        lat, lon, alt = frames.global_from_ned(self.home, n, e, d)
+        roll, pitch, yaw = frames.attitude_ned(s.psi, s.theta, s.phi)
+        prate, qrate, rrate = frames.body_rates_frd(s.p, s.q, s.r)
+        if name == "ATTITUDE":
+            return [mavlink.MAVLink_attitude_message(tb, roll, pitch, yaw, prate, qrate, rrate)]
+        if name == "ATTITUDE_QUATERNION":
+            q = frames.quaternion_ned(s.psi, s.theta, s.phi)
+            return [mavlink.MAVLink_attitude_quaternion_message(tb, *q, prate, qrate, rrate,
+                                                                [0.0] * 4)]
+        if name == "LOCAL_POSITION_NED":
+            return [mavlink.MAVLink_local_position_ned_message(tb, n, e, d, vn, ve, vd)]
+        if name == "GLOBAL_POSITION_INT":
+            hdg = int(round(math.degrees(yaw) % 360 * 100)) % 36000
+            return [mavlink.MAVLink_global_position_int_message(
+                tb, frames.degE7(lat), frames.degE7(lon), frames.mm(alt), frames.mm(-d),
+                frames.cm_s(vn), frames.cm_s(ve), frames.cm_s(vd), hdg)]
+        if name == "GPS_RAW_INT":
+            return [mavlink.MAVLink_gps_raw_int_message(
+                int(time.time() * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX, frames.degE7(lat),
+                frames.degE7(lon), frames.mm(alt), 80, 100, frames.cm_s(math.hypot(vn, ve)),
+                int(round(math.degrees(math.atan2(ve, vn)) % 360 * 100)) % 36000, 14)]
+        if name == "HOME_POSITION":
+            return [self._home_position()]
+        if name == "EXTENDED_SYS_STATE":
+            return [mavlink.MAVLink_extended_sys_state_message(
+                mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed)]
+        if name == "VFR_HUD":
+            u_max = 4 * self.controller.model.k * self.controller.model.w_max ** 2
+            return [mavlink.MAVLink_vfr_hud_message(
+                math.hypot(vn, ve), math.hypot(vn, ve), int(math.degrees(yaw) % 360),
+                int(round(100 * s.u / u_max)) if u_max > 0 else 0, alt, -vd)]
+        if name == "SYS_STATUS":
+            sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                       | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                       | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+                       | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+            volt, rem = self._battery()
+            return [mavlink.MAVLink_sys_status_message(
+                sensors, sensors, sensors, 200, int(volt * 1000), int(s.u * 1.5 * 100), rem,
+                0, 0, 0, 0, 0, 0)]
+        if name == "BATTERY_STATUS":
+            volt, rem = self._battery()
+            cells = [int(volt * 1000 / 3)] * 3 + [65535] * 7
+            return [mavlink.MAVLink_battery_status_message(
+                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
+                cells, int(s.u * 1.5 * 100), -1, -1, rem)]
+        if name == "SERVO_OUTPUT_RAW":
+            wmax = self.controller.model.w_max or 1.0
+            pwm = [int(1000 + 1000 * min(max(w / wmax, 0.0), 1.0)) for w in s.w]
+            return [mavlink.MAVLink_servo_output_raw_message(
+                int(time.time() * 1e6) & 0xFFFFFFFF, 0, *pwm, 0, 0, 0, 0)]
+        if name == "NAMED_VALUE_FLOAT":
+            return [mavlink.MAVLink_named_value_float_message(tb, b"SAT_THETA",
+                                                               float(s.sat_theta)),
+                    mavlink.MAVLink_named_value_float_message(tb, b"SAT_PHI", float(s.sat_phi))]
+        if name == "MISSION_CURRENT":
+            return [mavlink.MAVLink_mission_current_message(self.mission_current)]
+        if name == "AUTOPILOT_VERSION":
+            return [mavlink.MAVLink_autopilot_version_message(
+                CAPABILITIES, (1 << 24) | (15 << 16) | (0 << 8) | 255, 0, 0, 0,
+                [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5143534D)]
+        return []
+
+    def _home_position(self):
+        lat, lon, alt = self.home
+        return mavlink.MAVLink_home_position_message(
+            frames.degE7(lat), frames.degE7(lon), frames.mm(alt), 0.0, 0.0, 0.0,
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+
+    def _battery(self) -> tuple[float, int]:
+        """A simulated 3S battery draining with time in the air (10 minutes to empty)."""
+        remaining = max(0.0, 1.0 - self.snapshot.t / 600.0) if self.armed else \
+            max(0.0, 1.0 - self.snapshot.t / 6000.0)
+        return 10.5 + 2.1 * remaining, int(round(100 * remaining))
+
+    # ---- state ---------------------------------------------------------------------
+    def _update_snapshot(self, t: float) -> None:
+        o = dict(zip(self.plant.OUTPUTS, self.plant.outputs, strict=True))
+        c = dict(zip(self.controller.OUTPUTS, self.controller.outputs, strict=True))
+        sat_t = sum(int(c[f"sat{i}_theta"]) << (i - 1) for i in range(1, 5))
+        sat_p = sum(int(c[f"sat{i}_phi"]) << (i - 1) for i in range(1, 5))
+        self.snapshot = Snapshot(t, o["x"], o["y"], o["z"], o["psi"], o["theta"], o["phi"],
+                                 o["vx"], o["vy"], o["vz"], o["p"], o["q"], o["r"],
+                                 (o["w1"], o["w2"], o["w3"], o["w4"]), o["u"], sat_t, sat_p)
+
+    def _hold_here(self, z: float | None = None) -> None:
+        s = self.snapshot
+        self.reference.reference = Hold(s.x, s.y, s.z if z is None else z, s.psi)
+
+    def _set_mode(self, mode: str) -> None:
+        if mode == self.mode:
+            return
+        self.mode = mode
+        c = self.controller
+        manual = mode in MANUAL_MODES
+        for axis, pname in (("throttle", "QC_MAN_THR"), ("yaw", "QC_MAN_YAW"),
+                            ("pitch", "QC_MAN_PITCH"), ("roll", "QC_MAN_ROLL")):
+            c.set_mode(axis, "manual" if manual and self.params.values[pname] else "auto")
+        if mode in ("hold", "posctl", "offboard") or manual:
+            self._hold_here()
+        elif mode == "land":
+            s = self.snapshot
+            speed = self.params.values["QC_MIS_SPEED"]
+            self.reference.reference = Waypoints(((s.x, s.y, s.z), (s.x, s.y, -0.1)),
+                                                 min(speed, 0.3), s.t, s.psi)
+            self.landed = mavlink.MAV_LANDED_STATE_LANDING
+        elif mode == "mission":
+            self._start_mission()
+        elif mode == "takeoff":
+            self._start_takeoff()
+
+    def _start_takeoff(self) -> None:
+        alt = self.takeoff_alt if self.takeoff_alt is not None else \
+            self.params.values["MIS_TAKEOFF_ALT"]
+        self.takeoff_alt = alt
+        if self.armed:
+            s = self.snapshot
+            self.reference.reference = Hold(s.x, s.y, alt, s.psi)
+            self.landed = mavlink.MAV_LANDED_STATE_TAKEOFF
+
+    def _start_mission(self) -> None:
+        s = self.snapshot
+        pts = [(s.x, s.y, max(s.z, 0.0))]
+        for item in self.mission[self.mission_current:]:
+            pt = item["point"]
+            if pt is not None:  # a takeoff without a position climbs where it is
+                pts.append((pts[-1][0] if pt[0] is None else pt[0],
+                            pts[-1][1] if pt[1] is None else pt[1], pt[2]))
+        speed = self.params.values["QC_MIS_SPEED"]
+        self.reference.reference = Waypoints(tuple(pts), speed, s.t, s.psi)
+
+    def _vehicle_logic(self, t: float) -> None:
+        s = self.snapshot
+        on_ground = s.z < 0.01 and abs(s.vz) < 0.05
+        if self.mode == "takeoff" and self.armed and self.takeoff_alt is not None:
+            self.landed = mavlink.MAV_LANDED_STATE_TAKEOFF
+            if abs(s.z - self.takeoff_alt) < 0.05:
+                self.landed = mavlink.MAV_LANDED_STATE_IN_AIR
+                self.takeoff_alt = None
+                self.statustext("Takeoff complete")
+                self._set_mode("hold")
+        elif self.mode == "land":
+            if on_ground:
+                if self._ground_since is None:
+                    self._ground_since = t
+                elif t - self._ground_since >= 1.0:
+                    self.landed = mavlink.MAV_LANDED_STATE_ON_GROUND
+                    self._disarm("Landing detected, disarmed")
+                    self._set_mode("hold")
+            else:
+                self._ground_since = None
+        elif self.armed and self.landed != mavlink.MAV_LANDED_STATE_TAKEOFF:
+            self.landed = (mavlink.MAV_LANDED_STATE_ON_GROUND if on_ground
+                           else mavlink.MAV_LANDED_STATE_IN_AIR)
+        if self.mode == "mission":
+            self._mission_progress(s)
+        if self.mode in MANUAL_MODES:
+            self._manual_inputs(t)
+
+    def _disarm(self, text: str) -> None:
+        self.armed = False
+        self.controller.armed = False
+        self._ground_since = None
+        self.statustext(text)
+
+    # ---- handlers (master thread) --------------------------------------------------
+    def _handle(self, link: Link, msg) -> None:
+        handler = getattr(self, f"_on_{msg.get_type().lower()}", None)
+        if handler is not None:
+            try:
+                handler(link, msg)
+            except (ValueError, TypeError, KeyError) as e:
+                self.counters["handler_errors"] += 1
+                self.statustext(f"rejected {msg.get_type()}: {e}"[:50],
+                                mavlink.MAV_SEVERITY_WARNING)
+
+    def _on_heartbeat(self, link, msg):
+        self.counters["gcs_heartbeats"] += 1
+
+    # parameters
+    def _param_value(self, name: str):
+        spec = self.params.specs[name]
+        return mavlink.MAVLink_param_value_message(
+            name.encode(), encode(spec, self.params.values[name]), spec.type,
+            len(self.params.order), self.params.index(name))
+
+    def _on_param_request_list(self, link, msg):
+        for name in self.params.order:
+            link.send(self._param_value(name))
+
+    def _on_param_request_read(self, link, msg):
+        name = msg.param_id if msg.param_index < 0 else None
+        if name is None and 0 <= msg.param_index < len(self.params.order):
+            name = self.params.order[msg.param_index]
+        if name in self.params.specs:
+            link.send(self._param_value(name))
+
+    def _on_param_set(self, link, msg):
+        name = msg.param_id
+        spec = self.params.specs.get(name)
+        if spec is None:
+            self.statustext(f"unknown parameter {name}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            return
+        value = decode(spec, msg.param_value, msg.param_type)
+        reason = self.params.set(name, value)
+        if reason is not None:
+            self.statustext(f"param rejected: {reason}"[:50], mavlink.MAV_SEVERITY_WARNING)
+        elif name in GAIN_KEYS:
+            self.controller.set_gains(_gains_from(self.params.values))
+        self._broadcast(self._param_value(name))
+
+    # commands
+    def _ack(self, link, cmd: int, result: int, text: str | None = None, msg=None):
+        if text:
+            self.statustext(text, mavlink.MAV_SEVERITY_WARNING
+                            if result != mavlink.MAV_RESULT_ACCEPTED else mavlink.MAV_SEVERITY_INFO)
+        link.send(mavlink.MAVLink_command_ack_message(
+            cmd, result, 0, 0, msg.get_srcSystem() if msg else 0,
+            msg.get_srcComponent() if msg else 0))
+
+    def _on_command_long(self, link, msg):
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+             msg.param7]
+        self._command(link, msg, msg.command, p, global_int=False)
+
+    def _on_command_int(self, link, msg):
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
+        self._command(link, msg, msg.command, p, global_int=True, frame=msg.frame)
+
+    def _command(self, link, msg, cmd, p, global_int, frame=None):
+        handler = COMMANDS.get(cmd)
+        if handler is None:
+            self._ack(link, cmd, mavlink.MAV_RESULT_UNSUPPORTED, msg=msg)
+            return
+        result, text = handler(self, p, global_int)
+        self._ack(link, cmd, result, text, msg)
+
+    def _cmd_arm(self, p, _gi):
+        arm = p[0] >= 0.5
+        force = int(p[1]) == 21196
+        if arm:
+            if self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED, None
+            if self.landed != mavlink.MAV_LANDED_STATE_ON_GROUND and not force:
+                return mavlink.MAV_RESULT_DENIED, "Arming denied: not on the ground"
+            if self.mode in MANUAL_MODES and self.manual["z"] > 100 and \
+                    self.params.values["QC_MAN_THR"]:
+                return mavlink.MAV_RESULT_DENIED, "Arming denied: throttle not low"
+            self.armed = True
+            self.controller.armed = True
+            self._hold_here(0.0 if self.landed == mavlink.MAV_LANDED_STATE_ON_GROUND else None)
+            if self.mode == "takeoff":
+                self._start_takeoff()
+            return mavlink.MAV_RESULT_ACCEPTED, "Armed"
+        if not self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED, None
+        if self.landed not in (mavlink.MAV_LANDED_STATE_ON_GROUND,) and not force:
+            return mavlink.MAV_RESULT_DENIED, "Disarming denied: in the air"
+        self._disarm("Disarmed")
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _relative_alt(self, alt_amsl: float) -> float:
+        return alt_amsl - self.home[2]
+
+    def _cmd_takeoff(self, p, _gi):
+        alt = p[6]
+        if math.isnan(alt):
+            rel = self.params.values["MIS_TAKEOFF_ALT"]
+        elif not math.isfinite(alt):
+            return mavlink.MAV_RESULT_DENIED, "Takeoff denied: altitude not finite"
+        else:
+            rel = self._relative_alt(alt)
+        if not 0.05 <= rel <= 20.0:
+            return mavlink.MAV_RESULT_DENIED, f"Takeoff denied: altitude {rel:.2f} m"
+        self.takeoff_alt = rel
+        self.mode = "takeoff"
+        self._start_takeoff()
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_land(self, p, _gi):
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED, "Land denied: not armed"
+        self._set_mode("land")
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_set_mode(self, p, _gi):
+        base, main, sub = int(p[0]), int(p[1]), int(p[2])
+        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return mavlink.MAV_RESULT_UNSUPPORTED, "Only custom (PX4) modes are supported"
+        mode = MODE_BY_PX4.get((main, sub if main == 4 else 0))
+        if mode is None:
+            return mavlink.MAV_RESULT_DENIED, f"Unknown mode {main}/{sub}"
+        return self._switch_mode(mode)
+
+    def _switch_mode(self, mode):
+        if mode == "mission" and not self.mission:
+            return mavlink.MAV_RESULT_DENIED, "Mission denied: no mission"
+        if mode == "takeoff":
+            return self._cmd_takeoff([math.nan] * 7, False)
+        if mode == "land" and not self.armed:
+            return mavlink.MAV_RESULT_DENIED, "Land denied: not armed"
+        self._set_mode(mode)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_mission_start(self, p, _gi):
+        if not self.mission:
+            return mavlink.MAV_RESULT_DENIED, "Mission denied: no mission"
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED, "Mission denied: not armed"
+        first = int(p[0])
+        if 0 <= first < len(self.mission):
+            self.mission_current = first
+        self.mode = "hold"
+        self._set_mode("mission")
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_reposition(self, p, global_int):
+        lat, lon, alt = p[4], p[5], p[6]
+        if global_int:
+            lat, lon = lat / 1e7, lon / 1e7
+        if not all(math.isfinite(v) for v in (lat, lon, alt)):
+            return mavlink.MAV_RESULT_DENIED, "Reposition denied: position not finite"
+        if not self.armed:
+            return mavlink.MAV_RESULT_DENIED, "Reposition denied: not armed"
+        n, e, d = frames.ned_from_global(self.home, lat, lon, alt)
+        x, y, z = frames.paper_from_ned(n, e, d)
+        if math.hypot(x, y) > 1000 or not 0.05 <= z <= 100:
+            return mavlink.MAV_RESULT_DENIED, "Reposition denied: out of range"
+        s = self.snapshot
+        self.mode = "hold"
+        self.reference.reference = Waypoints(((s.x, s.y, s.z), (x, y, z)),
+                                             self.params.values["QC_MIS_SPEED"], s.t, s.psi)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_message_interval(self, p, _gi):
+        name = STREAM_IDS.get(int(p[0])) if math.isfinite(p[0]) else None
+        if name is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, None
+        if name == "HEARTBEAT":
+            return mavlink.MAV_RESULT_DENIED, "The heartbeat stays at 1 Hz"
+        us = p[1]
+        if not math.isfinite(us) or us < -1:
+            return mavlink.MAV_RESULT_DENIED, "Message interval denied: bad interval"
+        self.intervals[name] = STREAMS[name] if us == 0 else (0.0 if us == -1 else us / 1e6)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_request_message(self, p, _gi):
+        msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+        name = STREAM_IDS.get(msg_id)
+        if name is None:
+            return mavlink.MAV_RESULT_UNSUPPORTED, None
+        msgs = [self._heartbeat()] if name == "HEARTBEAT" else self._telemetry(name)
+        for m in msgs:
+            self._broadcast(m)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_capabilities(self, p, _gi):
+        for m in self._telemetry("AUTOPILOT_VERSION"):
+            self._broadcast(m)
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_home(self, p, _gi):
+        self._broadcast(self._home_position())
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    def _cmd_change_speed(self, p, _gi):
+        speed = p[1]
+        if speed == -1 or (math.isfinite(speed) and speed == 0):
+            return mavlink.MAV_RESULT_ACCEPTED, None
+        reason = self.params.set("QC_MIS_SPEED", speed) if math.isfinite(speed) else "speed"
+        if reason:
+            return mavlink.MAV_RESULT_DENIED, f"Speed denied: {reason}"[:50]
+        return mavlink.MAV_RESULT_ACCEPTED, None
+
+    # legacy SET_MODE message (MAVProxy's mode command)
+    def _on_set_mode(self, link, msg):
+        main = (msg.custom_mode >> 16) & 0xFF
+        sub = (msg.custom_mode >> 24) & 0xFF
+        mode = MODE_BY_PX4.get((main, sub if main == 4 else 0))
+        if mode is not None:
+            self._switch_mode(mode)
+
+    # setpoints
+    def _on_set_position_target_local_ned(self, link, msg):
+        if self.mode != "offboard":
+            self.counters["setpoint_not_offboard"] += 1
+            return
+        if msg.type_mask & 0b111:  # position ignored: only position setpoints are used
+            return
+        vals = (msg.x, msg.y, msg.z)
+        if not all(math.isfinite(v) for v in vals):
+            self.statustext("setpoint rejected: not finite", mavlink.MAV_SEVERITY_WARNING)
+            return
+        x, y, z = frames.paper_from_ned(*vals)
+        if z < 0 or z > 100 or math.hypot(x, y) > 1000:
+            self.statustext("setpoint rejected: out of range", mavlink.MAV_SEVERITY_WARNING)
+            return
+        psi = self.snapshot.psi if msg.type_mask & 1024 or not math.isfinite(msg.yaw) \
+            else frames.yaw_to_psi(msg.yaw)
+        self.reference.reference = Hold(x, y, z, psi)
+
+    def _on_set_position_target_global_int(self, link, msg):
+        if self.mode != "offboard":
+            self.counters["setpoint_not_offboard"] += 1
+            return
+        if msg.type_mask & 0b111:
+            return
+        alt = msg.alt
+        if msg.coordinate_frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT):
+            alt += self.home[2]
+        if not math.isfinite(alt):
+            self.statustext("setpoint rejected: not finite", mavlink.MAV_SEVERITY_WARNING)
+            return
+        n, e, d = frames.ned_from_global(self.home, msg.lat_int / 1e7, msg.lon_int / 1e7, alt)
+        x, y, z = frames.paper_from_ned(n, e, d)
+        if z < 0 or z > 100 or math.hypot(x, y) > 1000:
+            self.statustext("setpoint rejected: out of range", mavlink.MAV_SEVERITY_WARNING)
+            return
+        self.reference.reference = Hold(x, y, z, self.snapshot.psi)
+
+    # joystick
+    def _on_manual_control(self, link, msg):
+        vals = (msg.x, msg.y, msg.z, msg.r)
+        if not all(-1000 <= v <= 1000 for v in vals):
+            self.counters["manual_out_of_range"] += 1
+            return
+        self.manual.update({"x": msg.x, "y": msg.y, "z": msg.z, "r": msg.r,
+                            "t": self.snapshot.t})
+
+    def _manual_inputs(self, t: float) -> None:
+        c, m = self.controller, self.manual
+        if m["t"] is None or t - m["t"] > self.params.values["COM_RC_LOSS_T"]:
+            if any(v == "manual" for v in c.modes.values()):
+                for axis in c.modes:
+                    c.set_mode(axis, "auto")
+                self._hold_here()
+                self.statustext("Manual control lost: holding", mavlink.MAV_SEVERITY_WARNING)
+            return
+        tau = self.params.values["QC_MAN_TAU_MAX"]
+        model = c.model
+        c.manual.throttle = max(0.0, m["z"] / 500.0 * model.m * model.g)  # mid-stick hovers
+        c.manual.yaw = -m["r"] / 1000.0 * tau  # stick right: clockwise, psi decreases
+        c.manual.pitch = -m["x"] / 1000.0 * tau  # stick forward: nose down, towards +x
+        c.manual.roll = -m["y"] / 1000.0 * tau  # stick right: right side down, towards -y
+        for axis, pname in (("throttle", "QC_MAN_THR"), ("yaw", "QC_MAN_YAW"),
+                            ("pitch", "QC_MAN_PITCH"), ("roll", "QC_MAN_ROLL")):
+            c.set_mode(axis, "manual" if self.params.values[pname] else "auto")
+
+    # missions
+    def _on_mission_count(self, link, msg):
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            link.send(mavlink.MAVLink_mission_ack_message(
+                msg.get_srcSystem(), msg.get_srcComponent(),
+                mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type))
+            return
+        if msg.count > 500:
+            link.send(mavlink.MAVLink_mission_ack_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_NO_SPACE, 0))
+            return
+        self.mission_upload = {"count": msg.count, "items": [], "link": link,
+                               "src": (msg.get_srcSystem(), msg.get_srcComponent())}
+        if msg.count == 0:
+            self._finish_upload()
+        else:
+            link.send(mavlink.MAVLink_mission_request_int_message(
+                *self.mission_upload["src"], 0, 0))
+
+    def _on_mission_item_int(self, link, msg):
+        up = self.mission_upload
+        if up is None or msg.seq != len(up["items"]):
+            return
+        item = self._mission_item(msg)
+        if isinstance(item, str):
+            link.send(mavlink.MAVLink_mission_ack_message(
+                *up["src"], mavlink.MAV_MISSION_INVALID, 0))
+            self.statustext(f"Mission rejected: {item}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            self.mission_upload = None
+            return
+        up["items"].append(item)
+        if len(up["items"]) == up["count"]:
+            self._finish_upload()
+        else:
+            link.send(mavlink.MAVLink_mission_request_int_message(*up["src"],
+                                                                  len(up["items"]), 0))
+
+    def _finish_upload(self):
+        up = self.mission_upload
+        self.mission = up["items"]
+        self.mission_current = 0
+        self.mission_upload = None
+        up["link"].send(mavlink.MAVLink_mission_ack_message(
+            *up["src"], mavlink.MAV_MISSION_ACCEPTED, 0))
+
+    def _mission_item(self, msg):
+        """A stored item: the raw fields (for download) and the point it flies to."""
+        raw = {k: getattr(msg, k) for k in ("frame", "command", "current", "autocontinue",
+                                            "param1", "param2", "param3", "param4", "x", "y",
+                                            "z", "mission_type")}
+        point = None
+        if msg.command in (mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF,
+                           mavlink.MAV_CMD_NAV_LOITER_TIME, mavlink.MAV_CMD_NAV_LAND):
+            if msg.frame not in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                 mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT):
+                return f"frame {msg.frame} not supported"
+            alt = msg.z + (self.home[2] if msg.frame in (
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) else 0.0)
+            if not (math.isfinite(msg.z) and -90e7 <= msg.x <= 90e7 and -180e7 <= msg.y <= 180e7):
+                return "position out of range"
+            n, e, d = frames.ned_from_global(self.home, msg.x / 1e7, msg.y / 1e7, alt)
+            x, y, z = frames.paper_from_ned(n, e, d)
+            if msg.command == mavlink.MAV_CMD_NAV_LAND:
+                z = 0.0
+            if msg.command == mavlink.MAV_CMD_NAV_TAKEOFF and (msg.x == 0 and msg.y == 0):
+                x = y = None
+            if math.hypot(x or 0.0, y or 0.0) > 1000 or not -0.01 <= z <= 100:
+                return "position out of range"
+            point = (x, y, z)
+        elif msg.command not in (mavlink.MAV_CMD_DO_CHANGE_SPEED,):
+            return f"command {msg.command} not supported"
+        return {"raw": raw, "point": point}
+
+    def _on_mission_request_list(self, link, msg):
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            link.send(mavlink.MAVLink_mission_count_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+            return
+        link.send(mavlink.MAVLink_mission_count_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), len(self.mission), 0))
+
+    def _on_mission_request_int(self, link, msg):
+        if not 0 <= msg.seq < len(self.mission):
+            link.send(mavlink.MAVLink_mission_ack_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                0))
+            return
+        r = self.mission[msg.seq]["raw"]
+        link.send(mavlink.MAVLink_mission_item_int_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), msg.seq, r["frame"], r["command"],
+            int(msg.seq == self.mission_current), r["autocontinue"], r["param1"], r["param2"],
+            r["param3"], r["param4"], r["x"], r["y"], r["z"], 0))
+
+    _on_mission_request = _on_mission_request_int
+
+    def _on_mission_clear_all(self, link, msg):
+        self.mission = []
+        self.mission_current = 0
+        if self.mode == "mission":
+            self._set_mode("hold")
+        link.send(mavlink.MAVLink_mission_ack_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED, 0))
+
+    def _on_mission_set_current(self, link, msg):
+        if 0 <= msg.seq < len(self.mission):
+            self.mission_current = msg.seq
+            if self.mode == "mission":
+                self._start_mission()
+        self._broadcast(mavlink.MAVLink_mission_current_message(self.mission_current))
+
+    def _mission_progress(self, s: Snapshot) -> None:
+        while self.mission_current < len(self.mission):
+            item = self.mission[self.mission_current]
+            pt = item["point"]
+            if pt is not None:
+                x = s.x if pt[0] is None else pt[0]
+                y = s.y if pt[1] is None else pt[1]
+                if math.dist((s.x, s.y, s.z), (x, y, pt[2])) > self.params.values["QC_ACC_RAD"]:
+                    return
+            self._broadcast(mavlink.MAVLink_mission_item_reached_message(self.mission_current))
+            if item["raw"]["command"] == mavlink.MAV_CMD_NAV_LAND:
+                self.mission_current += 1
+                self._set_mode("land")
+                return
+            self.mission_current += 1
+            self._broadcast(mavlink.MAVLink_mission_current_message(
+                min(self.mission_current, len(self.mission) - 1)))
+        if self.mission_current >= len(self.mission):
+            self.mission_current = max(len(self.mission) - 1, 0)
+            self.statustext("Mission finished, holding")
+            self._set_mode("hold")
+
+
+class _Obj:
+    def __init__(self, d):
+        self.__dict__.update(d)
+
+
+def _gains_from(values: dict) -> Gains:
+    g = {GAIN_KEYS[k]: values[k] for k in GAIN_KEYS}
+    return Gains(g["a_z1"], g["a_z2"], g["a_psi1"], g["a_psi2"],
+                 tuple(g[f"M_theta{i}"] for i in range(1, 5)),
+                 tuple(g[f"M_phi{i}"] for i in range(1, 5)))
+
+
+def _check_gains(g: dict) -> None:
+    Gains(g["a_z1"], g["a_z2"], g["a_psi1"], g["a_psi2"],
+          tuple(g[f"M_theta{i}"] for i in range(1, 5)),
+          tuple(g[f"M_phi{i}"] for i in range(1, 5))).check()
+
+
+COMMANDS = {
+    mavlink.MAV_CMD_COMPONENT_ARM_DISARM: MavlinkBridge._cmd_arm,
+    mavlink.MAV_CMD_NAV_TAKEOFF: MavlinkBridge._cmd_takeoff,
+    mavlink.MAV_CMD_NAV_LAND: MavlinkBridge._cmd_land,
+    mavlink.MAV_CMD_DO_SET_MODE: MavlinkBridge._cmd_set_mode,
+    mavlink.MAV_CMD_MISSION_START: MavlinkBridge._cmd_mission_start,
+    mavlink.MAV_CMD_DO_REPOSITION: MavlinkBridge._cmd_reposition,
+    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: MavlinkBridge._cmd_message_interval,
+    mavlink.MAV_CMD_REQUEST_MESSAGE: MavlinkBridge._cmd_request_message,
+    mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: MavlinkBridge._cmd_capabilities,
+    mavlink.MAV_CMD_GET_HOME_POSITION: MavlinkBridge._cmd_home,
+    mavlink.MAV_CMD_DO_CHANGE_SPEED: MavlinkBridge._cmd_change_speed,
+}
