@@ -16,7 +16,6 @@ Three threads share the work:
 from __future__ import annotations
 
 import math
-import os
 import queue
 import struct
 import threading
@@ -25,20 +24,15 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
 
-from pymavlink import mavutil  # noqa: E402
+from quadcosim.cosim.controller import Gains
+from quadcosim.cosim.master import Master, Observer, RunResult
+from quadcosim.cosim.reference import Hold, Waypoints
 
-from quadcosim.cosim.controller import Gains  # noqa: E402
-from quadcosim.cosim.master import Master, Observer, RunResult  # noqa: E402
-from quadcosim.cosim.reference import Hold, Waypoints  # noqa: E402
-
-from . import frames  # noqa: E402
-from .params import GAIN_KEYS, ParamStore, decode, encode, specs  # noqa: E402
-
-mavlink = mavutil.mavlink
-if mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pragma: no cover - depends on import order
-    raise ImportError("pymavlink was imported for MAVLink 1 before quadcosim set MAVLINK20=1")
+from . import frames
+from .params import GAIN_KEYS, ParamStore, decode, encode, specs
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
 
@@ -88,6 +82,7 @@ class TlogWriter:
         with self._lock:
             if self._f is not None:
                 self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
+                self._f.flush()  # a session that dies keeps its log
 
     def close(self) -> None:
         with self._lock:
@@ -106,6 +101,9 @@ class Link:
                                                source_component=COMPONENT_ID,
                                                dialect="common", robust_parsing=True,
                                                autoreconnect=True)
+        # MAVLink 2, common dialect, whatever pymavlink's global choice (MAVLINK20)
+        self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=SYSTEM_ID,
+                                        srcComponent=COMPONENT_ID)
         self.conn.mav.robust_parsing = True
         self.lock = threading.Lock()
         self.tlog = tlog
@@ -192,6 +190,7 @@ class MavlinkBridge(Observer):
         self.mission_upload: dict | None = None
         self.manual = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
         self._ground_since: float | None = None
+        self._after_ack: list = []
         self.statustexts: list[str] = []
 
     # ---- observer hooks ------------------------------------------------------------
@@ -572,8 +571,11 @@ class MavlinkBridge(Observer):
         if handler is None:
             self._ack(link, cmd, mavlink.MAV_RESULT_UNSUPPORTED, msg=msg)
             return
+        self._after_ack = []
         result, text = handler(self, p, global_int)
         self._ack(link, cmd, result, text, msg)
+        for m in self._after_ack:  # requested messages follow the ACK, as PX4 does
+            self._broadcast(m)
 
     def _cmd_arm(self, p, _gi):
         arm = p[0] >= 0.5
@@ -689,18 +691,16 @@ class MavlinkBridge(Observer):
         name = STREAM_IDS.get(msg_id)
         if name is None:
             return mavlink.MAV_RESULT_UNSUPPORTED, None
-        msgs = [self._heartbeat()] if name == "HEARTBEAT" else self._telemetry(name)
-        for m in msgs:
-            self._broadcast(m)
+        self._after_ack += [self._heartbeat()] if name == "HEARTBEAT" else \
+            self._telemetry(name)
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def _cmd_capabilities(self, p, _gi):
-        for m in self._telemetry("AUTOPILOT_VERSION"):
-            self._broadcast(m)
+        self._after_ack += self._telemetry("AUTOPILOT_VERSION")
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def _cmd_home(self, p, _gi):
-        self._broadcast(self._home_position())
+        self._after_ack.append(self._home_position())
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def _cmd_change_speed(self, p, _gi):

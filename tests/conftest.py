@@ -5,7 +5,11 @@ from __future__ import annotations
 import math
 import os
 
-import pytest
+# pymavlink picks MAVLink 1 or 2 once, at its first import: the ground stations of the
+# tests (and the tlog reader) speak MAVLink 2, as the vehicle does.
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest  # noqa: E402
 
 # Tests build into their own cache folder unless the caller chose one.
 os.environ.setdefault("QUADCOSIM_CACHE_DIR",

@@ -1,0 +1,138 @@
+"""A served vehicle for the MAVLink tests: `quadcosim serve` in a thread, on 127.0.0.1,
+with a bounded lifetime; and a pymavlink ground station."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from quadcosim.cosim.scenario import load  # noqa: E402
+from quadcosim.mavlink_bridge.serve import serve_scenario  # noqa: E402
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Served:
+    """A running vehicle: .master, .bridge, .port, .urls; .result after stop()."""
+
+    def __init__(self, urls, out_dir, scenario="hover", overrides=(), realtime=1.0,
+                 max_seconds=120.0, **kw):
+        self.urls = urls
+        self.ready = threading.Event()
+        self.result = None
+        self.error = None
+        s = load(SCENARIOS / f"{scenario}.toml", list(overrides))
+
+        def on_ready(master, bridge):
+            self.master, self.bridge = master, bridge
+            self.ready.set()
+
+        def target():
+            try:
+                self.result = serve_scenario(s, urls, out_dir=out_dir, realtime=realtime,
+                                             stop_after=max_seconds, on_ready=on_ready, **kw)
+            except BaseException as e:  # surfaced by stop()
+                self.error = e
+                self.ready.set()
+
+        self.thread = threading.Thread(target=target, daemon=True)
+        self.thread.start()
+        assert self.ready.wait(30), "the vehicle did not start"
+        if self.error:
+            raise self.error
+
+    def stop(self):
+        if self.thread.is_alive():
+            self.master.request_stop("test finished")
+            self.thread.join(15)
+        if self.error:
+            raise self.error
+        return self.result
+
+
+@contextmanager
+def served(tmp_path, **kw):
+    port = free_udp_port()
+    v = Served([f"udpout:127.0.0.1:{port}"], tmp_path, **kw)
+    v.port = port
+    try:
+        yield v
+    finally:
+        v.stop()
+
+
+class GCS:
+    """A pymavlink ground station listening where the vehicle sends (udpin)."""
+
+    def __init__(self, port: int, system=255, component=190, signing_key=None):
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system,
+                                               source_component=component)
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self.mav = self.conn.mav
+        self.pending: list = []
+        hb = self.wait("HEARTBEAT", timeout=10)
+        assert hb is not None, "no heartbeat from the vehicle"
+        self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
+                                mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def _matches(self, m, types, cond):
+        types = [types] if isinstance(types, str) else types
+        return m.get_type() in types and (cond is None or cond(m))
+
+    def wait(self, types, timeout=5.0, cond=None):
+        """The first message of the given type(s) (that satisfies cond) within timeout;
+        messages of other types read meanwhile are kept for later waits, in order."""
+        for i, m in enumerate(self.pending):
+            if self._matches(m, types, cond):
+                del self.pending[: i + 1]
+                return m
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            m = self.conn.recv_match(blocking=True, timeout=max(0.01, end - time.monotonic()))
+            if m is None:
+                continue
+            if self._matches(m, types, cond):
+                return m
+            self.pending.append(m)
+            del self.pending[:-5000]
+        return None
+
+    def collect(self, types, seconds):
+        """Messages of the given type(s) arriving in the next seconds (fresh ones only)."""
+        self.pending.clear()
+        out, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = self.conn.recv_match(blocking=True, timeout=max(0.01, end - time.monotonic()))
+            if m is not None and self._matches(m, types, None):
+                out.append(m)
+        return out
+
+    def command(self, cmd, *params, timeout=5.0):
+        self.pending = [m for m in self.pending if m.get_type() != "COMMAND_ACK"]
+        p = list(params) + [0.0] * (7 - len(params))
+        self.mav.command_long_send(1, 1, cmd, 0, *p)
+        return self.wait("COMMAND_ACK", timeout, cond=lambda m: m.command == cmd)
+
+    def close(self):
+        self.conn.close()
