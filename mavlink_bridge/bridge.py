@@ -191,6 +191,7 @@ class MavlinkBridge(Observer):
         self.manual = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
         self._ground_since: float | None = None
         self._after_ack: list = []
+        self._loiter_until: float | None = None
         self.statustexts: list[str] = []
 
     # ---- observer hooks ------------------------------------------------------------
@@ -430,11 +431,11 @@ class MavlinkBridge(Observer):
         if mode == self.mode:
             return
         self.mode = mode
-        c = self.controller
+        # every axis automatic; in a manual mode the joystick's axes turn manual while
+        # MANUAL_CONTROL keeps coming (see _manual_inputs)
+        for axis in self.controller.modes:
+            self.controller.set_mode(axis, "auto")
         manual = mode in MANUAL_MODES
-        for axis, pname in (("throttle", "QC_MAN_THR"), ("yaw", "QC_MAN_YAW"),
-                            ("pitch", "QC_MAN_PITCH"), ("roll", "QC_MAN_ROLL")):
-            c.set_mode(axis, "manual" if manual and self.params.values[pname] else "auto")
         if mode in ("hold", "posctl", "offboard") or manual:
             self._hold_here()
         elif mode == "land":
@@ -458,15 +459,41 @@ class MavlinkBridge(Observer):
             self.landed = mavlink.MAV_LANDED_STATE_TAKEOFF
 
     def _start_mission(self) -> None:
+        """Fly to the current item: a straight leg from where the vehicle is, at
+        QC_MIS_SPEED; the next leg starts once the item is reached."""
+        self._loiter_until = None
+        while self.mission_current < len(self.mission):
+            item = self.mission[self.mission_current]
+            raw = item["raw"]
+            if item["point"] is not None:
+                break
+            if raw["command"] == mavlink.MAV_CMD_DO_CHANGE_SPEED and raw["param2"] > 0:
+                self.params.set("QC_MIS_SPEED", raw["param2"])
+            self.mission_current += 1
+        if self.mission_current >= len(self.mission):
+            self._mission_done()
+            return
         s = self.snapshot
-        pts = [(s.x, s.y, max(s.z, 0.0))]
-        for item in self.mission[self.mission_current:]:
-            pt = item["point"]
-            if pt is not None:  # a takeoff without a position climbs where it is
-                pts.append((pts[-1][0] if pt[0] is None else pt[0],
-                            pts[-1][1] if pt[1] is None else pt[1], pt[2]))
-        speed = self.params.values["QC_MIS_SPEED"]
-        self.reference.reference = Waypoints(tuple(pts), speed, s.t, s.psi)
+        self.reference.reference = Waypoints(((s.x, s.y, max(s.z, 0.0)), self._target()),
+                                             self.params.values["QC_MIS_SPEED"], s.t, s.psi)
+        self._broadcast(mavlink.MAVLink_mission_current_message(self.mission_current))
+
+    def _target(self) -> tuple[float, float, float]:
+        """The current item's point (a takeoff without a position climbs where it is)."""
+        x, y, z = self.mission[self.mission_current]["point"]
+        s = self.snapshot
+        return (s.x if x is None else x, s.y if y is None else y, z)
+
+    def _mission_done(self) -> None:
+        """Hold at the last waypoint (not where the vehicle happens to be)."""
+        last = self.mission[-1]["point"] if self.mission else None
+        self.mission_current = max(len(self.mission) - 1, 0)
+        self.statustext("Mission finished, holding")
+        self._set_mode("hold")
+        if last is not None:
+            s = self.snapshot
+            self.reference.reference = Hold(s.x if last[0] is None else last[0],
+                                            s.y if last[1] is None else last[1], last[2], s.psi)
 
     def _vehicle_logic(self, t: float) -> None:
         s = self.snapshot
@@ -475,9 +502,11 @@ class MavlinkBridge(Observer):
             self.landed = mavlink.MAV_LANDED_STATE_TAKEOFF
             if abs(s.z - self.takeoff_alt) < 0.05:
                 self.landed = mavlink.MAV_LANDED_STATE_IN_AIR
+                target = self.reference.reference  # keep holding the takeoff point
                 self.takeoff_alt = None
                 self.statustext("Takeoff complete")
                 self._set_mode("hold")
+                self.reference.reference = target
         elif self.mode == "land":
             if on_ground:
                 if self._ground_since is None:
@@ -900,26 +929,26 @@ class MavlinkBridge(Observer):
         self._broadcast(mavlink.MAVLink_mission_current_message(self.mission_current))
 
     def _mission_progress(self, s: Snapshot) -> None:
-        while self.mission_current < len(self.mission):
-            item = self.mission[self.mission_current]
-            pt = item["point"]
-            if pt is not None:
-                x = s.x if pt[0] is None else pt[0]
-                y = s.y if pt[1] is None else pt[1]
-                if math.dist((s.x, s.y, s.z), (x, y, pt[2])) > self.params.values["QC_ACC_RAD"]:
-                    return
-            self._broadcast(mavlink.MAVLink_mission_item_reached_message(self.mission_current))
-            if item["raw"]["command"] == mavlink.MAV_CMD_NAV_LAND:
-                self.mission_current += 1
-                self._set_mode("land")
-                return
-            self.mission_current += 1
-            self._broadcast(mavlink.MAVLink_mission_current_message(
-                min(self.mission_current, len(self.mission) - 1)))
         if self.mission_current >= len(self.mission):
-            self.mission_current = max(len(self.mission) - 1, 0)
-            self.statustext("Mission finished, holding")
-            self._set_mode("hold")
+            return
+        item = self.mission[self.mission_current]
+        if math.dist((s.x, s.y, s.z), self._target()) > self.params.values["QC_ACC_RAD"]:
+            return
+        raw = item["raw"]
+        if raw["command"] == mavlink.MAV_CMD_NAV_LOITER_TIME:
+            if self._loiter_until is None:
+                self._loiter_until = s.t + max(0.0, raw["param1"])
+            if s.t < self._loiter_until:
+                return
+        self._broadcast(mavlink.MAVLink_mission_item_reached_message(self.mission_current))
+        self.mission_current += 1
+        if raw["command"] == mavlink.MAV_CMD_NAV_LAND:
+            self._set_mode("land")
+            return
+        if self.mission_current >= len(self.mission):
+            self._mission_done()
+        else:
+            self._start_mission()
 
 
 class _Obj:

@@ -84,13 +84,16 @@ def served(tmp_path, **kw):
 class GCS:
     """A pymavlink ground station listening where the vehicle sends (udpin)."""
 
-    def __init__(self, port: int, system=255, component=190, signing_key=None):
+    def __init__(self, port: int, system=255, component=190, signing_key=None,
+                 wait_heartbeat=True):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system,
                                                source_component=component)
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.mav = self.conn.mav
         self.pending: list = []
+        if not wait_heartbeat:
+            return
         hb = self.wait("HEARTBEAT", timeout=10)
         assert hb is not None, "no heartbeat from the vehicle"
         self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
