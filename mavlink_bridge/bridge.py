@@ -64,7 +64,7 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
 
 DEFAULT_HOME = (49.4017, 2.7956, 0.0)  # Compiegne; altitude 0 m, so AMSL = height
 
@@ -852,6 +852,21 @@ class MavlinkBridge(Observer):
         else:
             link.send(mavlink.MAVLink_mission_request_int_message(*up["src"],
                                                                   len(up["items"]), 0))
+
+    def _on_mission_item(self, link, msg):
+        """The older float form (degrees): stored as MISSION_ITEM_INT would be."""
+        from types import SimpleNamespace
+
+        fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "current",
+                                                "autocontinue", "param1", "param2", "param3",
+                                                "param4", "z", "mission_type")}
+        is_global = msg.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT)
+        if is_global and not (math.isfinite(msg.x) and math.isfinite(msg.y)):
+            fields.update(x=10**10, y=10**10)  # refused below as out of range
+        else:
+            fields.update(x=int(round(msg.x * 1e7)) if is_global else int(msg.x),
+                          y=int(round(msg.y * 1e7)) if is_global else int(msg.y))
+        self._on_mission_item_int(link, SimpleNamespace(**fields))
 
     def _finish_upload(self):
         up = self.mission_upload
