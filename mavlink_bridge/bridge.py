@@ -191,6 +191,7 @@ class MavlinkBridge(Observer):
         self.manual = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
         self._ground_since: float | None = None
         self._after_ack: list = []
+        self._text_id = 0
         self._loiter_until: float | None = None
         self.statustexts: list[str] = []
 
@@ -310,8 +311,20 @@ class MavlinkBridge(Observer):
             link.send(msg)
 
     def statustext(self, text: str, severity=mavlink.MAV_SEVERITY_INFO) -> None:
+        """A STATUSTEXT; a text longer than 50 bytes goes out in chunks (MAVLink 2 id and
+        chunk_seq), as clients reassemble them."""
         self.statustexts.append(text)
-        self._broadcast(mavlink.MAVLink_statustext_message(severity, text[:50].encode()))
+        data = text.encode()[:50 * 20]
+        if len(data) <= 50:
+            self._broadcast(mavlink.MAVLink_statustext_message(severity, data))
+            return
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")  # a terminating empty chunk
+        for seq, chunk in enumerate(chunks):
+            self._broadcast(mavlink.MAVLink_statustext_message(severity, chunk,
+                                                               self._text_id, seq))
 
     def _heartbeat(self):
         main, sub = MODES[self.mode]
@@ -373,10 +386,14 @@ class MavlinkBridge(Observer):
             sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
                        | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                        | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_GPS
-                       | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS)
+                       | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+                       | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+            healthy = sensors
+            if self.landed != mavlink.MAV_LANDED_STATE_ON_GROUND and not self.armed:
+                healthy &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK  # cannot arm in the air
             volt, rem = self._battery()
             return [mavlink.MAVLink_sys_status_message(
-                sensors, sensors, sensors, 200, int(volt * 1000), int(s.u * 1.5 * 100), rem,
+                sensors, sensors, healthy, 200, int(volt * 1000), int(s.u * 1.5 * 100), rem,
                 0, 0, 0, 0, 0, 0)]
         if name == "BATTERY_STATUS":
             volt, rem = self._battery()
@@ -469,6 +486,8 @@ class MavlinkBridge(Observer):
                 break
             if raw["command"] == mavlink.MAV_CMD_DO_CHANGE_SPEED and raw["param2"] > 0:
                 self.params.set("QC_MIS_SPEED", raw["param2"])
+            # a DO item is done as soon as it is applied: reached, as MAVSDK counts it
+            self._broadcast(mavlink.MAVLink_mission_item_reached_message(self.mission_current))
             self.mission_current += 1
         if self.mission_current >= len(self.mission):
             self._mission_done()
@@ -486,7 +505,8 @@ class MavlinkBridge(Observer):
 
     def _mission_done(self) -> None:
         """Hold at the last waypoint (not where the vehicle happens to be)."""
-        last = self.mission[-1]["point"] if self.mission else None
+        last = next((it["point"] for it in reversed(self.mission)
+                     if it["point"] is not None), None)
         self.mission_current = max(len(self.mission) - 1, 0)
         self.statustext("Mission finished, holding")
         self._set_mode("hold")
@@ -567,15 +587,19 @@ class MavlinkBridge(Observer):
         name = msg.param_id
         spec = self.params.specs.get(name)
         if spec is None:
-            self.statustext(f"unknown parameter {name}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            self.statustext(f"unknown parameter {name}", mavlink.MAV_SEVERITY_WARNING)
             return
         value = decode(spec, msg.param_value, msg.param_type)
         reason = self.params.set(name, value)
         if reason is not None:
-            self.statustext(f"param rejected: {reason}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            self.statustext(f"param rejected: {reason}", mavlink.MAV_SEVERITY_WARNING)
         elif name in GAIN_KEYS:
             self.controller.set_gains(_gains_from(self.params.values))
         self._broadcast(self._param_value(name))
+        if reason is not None:  # the value kept (above), and why (PARAM_ERROR, as PX4 does)
+            link.send(mavlink.MAVLink_param_error_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), name.encode(),
+                self.params.index(name), mavlink.MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE))
 
     # commands
     def _ack(self, link, cmd: int, result: int, text: str | None = None, msg=None):
@@ -601,14 +625,17 @@ class MavlinkBridge(Observer):
             self._ack(link, cmd, mavlink.MAV_RESULT_UNSUPPORTED, msg=msg)
             return
         self._after_ack = []
-        result, text = handler(self, p, global_int)
+        try:
+            result, text = handler(self, p, global_int)
+        except (ValueError, OverflowError, TypeError) as e:  # e.g. NaN where an int is due
+            result, text = mavlink.MAV_RESULT_DENIED, f"Command {cmd} denied: {e}"
         self._ack(link, cmd, result, text, msg)
         for m in self._after_ack:  # requested messages follow the ACK, as PX4 does
             self._broadcast(m)
 
     def _cmd_arm(self, p, _gi):
         arm = p[0] >= 0.5
-        force = int(p[1]) == 21196
+        force = p[1] == 21196  # NaN (as MAVSDK sends) is not the magic number
         if arm:
             if self.armed:
                 return mavlink.MAV_RESULT_ACCEPTED, None
@@ -655,6 +682,8 @@ class MavlinkBridge(Observer):
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     def _cmd_set_mode(self, p, _gi):
+        if not all(math.isfinite(v) for v in p[:3]):
+            return mavlink.MAV_RESULT_DENIED, "Mode denied: mode numbers not finite"
         base, main, sub = int(p[0]), int(p[1]), int(p[2])
         if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_UNSUPPORTED, "Only custom (PX4) modes are supported"
@@ -678,7 +707,7 @@ class MavlinkBridge(Observer):
             return mavlink.MAV_RESULT_DENIED, "Mission denied: no mission"
         if not self.armed:
             return mavlink.MAV_RESULT_DENIED, "Mission denied: not armed"
-        first = int(p[0])
+        first = int(p[0]) if math.isfinite(p[0]) else 0
         if 0 <= first < len(self.mission):
             self.mission_current = first
         self.mode = "hold"
@@ -738,7 +767,7 @@ class MavlinkBridge(Observer):
             return mavlink.MAV_RESULT_ACCEPTED, None
         reason = self.params.set("QC_MIS_SPEED", speed) if math.isfinite(speed) else "speed"
         if reason:
-            return mavlink.MAV_RESULT_DENIED, f"Speed denied: {reason}"[:50]
+            return mavlink.MAV_RESULT_DENIED, f"Speed denied: {reason}"
         return mavlink.MAV_RESULT_ACCEPTED, None
 
     # legacy SET_MODE message (MAVProxy's mode command)
@@ -843,7 +872,7 @@ class MavlinkBridge(Observer):
         if isinstance(item, str):
             link.send(mavlink.MAVLink_mission_ack_message(
                 *up["src"], mavlink.MAV_MISSION_INVALID, 0))
-            self.statustext(f"Mission rejected: {item}"[:50], mavlink.MAV_SEVERITY_WARNING)
+            self.statustext(f"Mission rejected: {item}", mavlink.MAV_SEVERITY_WARNING)
             self.mission_upload = None
             return
         up["items"].append(item)
