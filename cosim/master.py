@@ -208,6 +208,7 @@ class Master:
                 started.append(u)
             for obs in self.observers:
                 obs.on_start(self)
+            pace0 = time.perf_counter()  # pacing starts at point 0, after the set-up
             while True:
                 t = self.time_of(k)
                 self.k = k
@@ -226,7 +227,7 @@ class Master:
                     check_finite(u, t)
                 k += 1
                 if period:
-                    deadline = wall0 + k * period
+                    deadline = pace0 + k * period
                     now = time.perf_counter()
                     if now > deadline:  # the step's work ended after the next point was due
                         result.deadline_misses += 1

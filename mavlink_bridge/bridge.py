@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import queue
+import socket
 import struct
 import threading
 import time
@@ -35,6 +36,15 @@ from . import frames
 from .params import GAIN_KEYS, ParamStore, decode, encode, specs
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
+
+#: Messages queued for the master thread at most (beyond: dropped and counted), and what
+#: it handles at one communication point at most.
+INBOX_SIZE = 2000
+#: Messages that only read the vehicle: the receiver answers them itself.
+READ_ONLY = frozenset({"HEARTBEAT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST",
+                       "MISSION_REQUEST_LIST", "REQUEST_DATA_STREAM"})
+STEP_BUDGET_MESSAGES = 400
+STEP_BUDGET_S = 0.004
 
 # PX4 custom modes: custom_mode = main << 16 | sub << 24
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6,
@@ -105,6 +115,12 @@ class Link:
         self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=SYSTEM_ID,
                                         srcComponent=COMPONENT_ID)
         self.conn.mav.robust_parsing = True
+        port = getattr(self.conn, "port", None)
+        if port is not None and hasattr(port, "setsockopt"):
+            try:  # room for bursts: the kernel drops what does not fit, unseen
+                port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+            except OSError:
+                pass
         self.lock = threading.Lock()
         self.tlog = tlog
         self.counters = counters
@@ -174,7 +190,8 @@ class MavlinkBridge(Observer):
         self.take_reference = take_reference  # False: the scenario's reference flies it
         self.counters: Counter = Counter()
         self.links: list[Link] = []
-        self.inbox: queue.Queue = queue.Queue(maxsize=20000)
+        # bounded: under a flood the excess is dropped (and counted), not buffered
+        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_SIZE)
         self.snapshot = Snapshot()
         self.intervals = dict(STREAMS)
         self._stop = threading.Event()
@@ -193,7 +210,7 @@ class MavlinkBridge(Observer):
         self._after_ack: list = []
         self._text_id = 0
         self._loiter_until: float | None = None
-        self.statustexts: list[str] = []
+        self.statustexts: list[str] = []  # the latest texts (bounded, see statustext)
 
     # ---- observer hooks ------------------------------------------------------------
     def on_start(self, master: Master) -> None:
@@ -225,13 +242,19 @@ class MavlinkBridge(Observer):
         self.statustext("quadcosim vehicle ready", mavlink.MAV_SEVERITY_INFO)
 
     def on_step(self, master: Master, k: int, t: float) -> None:
+        """Handle queued messages, within a budget of count and time per communication
+        point, so that a flood cannot hold the master past its deadline."""
         self._update_snapshot(t)
-        while True:
+        end = time.perf_counter() + STEP_BUDGET_S
+        for _ in range(STEP_BUDGET_MESSAGES):
             try:
                 link, msg = self.inbox.get_nowait()
             except queue.Empty:
                 break
             self._handle(link, msg)
+            if time.perf_counter() > end:
+                self.counters["budget_exhausted"] += 1
+                break
         self._vehicle_logic(t)
 
     def on_stop(self, master: Master, result: RunResult) -> None:
@@ -283,6 +306,11 @@ class MavlinkBridge(Observer):
         if link.tlog is not None:
             link.tlog.write(msg.get_msgbuf())
         self.counters["received"] += 1
+        if mtype in READ_ONLY:
+            # reads change nothing: answered here at once, so that a flood of them never
+            # queues up ahead of commands, nor costs the master thread its deadlines
+            getattr(self, f"_on_{mtype.lower()}")(link, msg)
+            return
         try:
             self.inbox.put_nowait((link, msg))
         except queue.Full:
@@ -300,7 +328,8 @@ class MavlinkBridge(Observer):
                     next_hb = now + 1.0
             for name, interval in list(self.intervals.items()):
                 if interval and interval > 0 and now - last.get(name, -1e9) >= interval:
-                    last[name] = now
+                    # keep the schedule (no drift from the polling delay), without bursts
+                    last[name] = max(last.get(name, -1e9) + interval, now - interval)
                     for msg in self._telemetry(name):
                         self._broadcast(msg)
             self._stop.wait(0.005)
@@ -314,6 +343,8 @@ class MavlinkBridge(Observer):
         """A STATUSTEXT; a text longer than 50 bytes goes out in chunks (MAVLink 2 id and
         chunk_seq), as clients reassemble them."""
         self.statustexts.append(text)
+        if len(self.statustexts) > 4000:  # a flood of refusals must not grow it forever
+            del self.statustexts[:2000]
         data = text.encode()[:50 * 20]
         if len(data) <= 50:
             self._broadcast(mavlink.MAVLink_statustext_message(severity, data))
@@ -564,6 +595,11 @@ class MavlinkBridge(Observer):
 
     def _on_heartbeat(self, link, msg):
         self.counters["gcs_heartbeats"] += 1
+
+    def _on_request_data_stream(self, link, msg):
+        """MAVProxy's legacy stream request: the streams run at their own rates (PX4 also
+        ignores it); counted only."""
+        self.counters["request_data_stream"] += 1
 
     # parameters
     def _param_value(self, name: str):

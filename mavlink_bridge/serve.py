@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -63,11 +65,20 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
         timer = threading.Timer(stop_after, master.request_stop, args=("time limit",))
         timer.daemon = True
         timer.start()
+    # A real-time loop beside a receiver thread: hand the interpreter over often (1 ms
+    # rather than 5 ms), and keep the long-lived start-up objects out of the collector's
+    # full passes, whose pauses would otherwise stall communication points.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)
+    gc.collect()
+    gc.freeze()
     try:
         if on_ready is not None:
             on_ready(master, bridge)
         result = master.run(None)
     finally:
+        gc.unfreeze()
+        sys.setswitchinterval(switch)
         if timer is not None:
             timer.cancel()
         for sig, h in old.items():
