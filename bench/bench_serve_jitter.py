@@ -6,9 +6,9 @@ The vehicle is ``serve_scenario`` (scenarios/hover.toml, realtime 1.0, MAVLink 2
 ``udpout:127.0.0.1:PORT``) in a thread of this process. Two observers are added before
 the run starts (through serve_scenario's ``on_ready``): one first among the master's
 observers takes perf_counter() at each communication point k, one last takes it when
-the observers of point k (recorder, bridge) are done. The start is perf_counter() at the
-end of on_ready, a few microseconds before Master.run takes its own (so the jitter is
-overestimated by those microseconds, if anything).
+the observers of point k (recorder, bridge) are done. The start is the wall time of
+point 0: the master's schedule starts there, after the units' set-up (point k is due at
+start + k T), so the jitter is overestimated by point 0's few microseconds, if anything.
 
 - jitter of point k: |wall time of point k - (start + k T)|, k >= 1, of the points in a
   phase's window: p50, p99, max. Targets: p99 < 2 ms alone, < 5 ms under the flood.
@@ -25,9 +25,10 @@ overestimated by those microseconds, if anything).
 - the kernel's drops on the vehicle's socket (/proc/net/udp), per phase: datagrams
   lost before the bridge's receiver read them (the bridge cannot count those).
 - the garbage collector's full (generation 2) collections in the window, and the longest
-  one: they stop every thread of the vehicle's process. ``--gc-freeze`` does
-  gc.collect(); gc.freeze() before the run (what a fix in serve_scenario could do), so
-  that they go through the objects made since, not the whole process.
+  one: they stop every thread of the vehicle's process. ``serve_scenario`` itself does
+  gc.collect(); gc.freeze() before the run, so that they go through the objects made
+  since, not the whole process; ``--gc-freeze`` does it once more from on_ready (an
+  experiment, now redundant).
 
 The ground station is a second process (``--flood-in thread``: a thread of this process,
 which then shares the vehicle's GIL): bound to the port the vehicle sends to, it learns
@@ -332,7 +333,7 @@ class Vehicle:
             if gc_freeze:
                 gc.collect()
                 gc.freeze()
-            self.start = time.perf_counter()  # Master.run's wall0 follows immediately
+            self.start = time.perf_counter()  # replaced by point 0's wall time once known
             self.ready.set()
 
         def target():
@@ -362,8 +363,8 @@ class Vehicle:
         """The points due within [t0, t1]. Called after the run: a point that came late,
         after t1, is there; one that never came (the run ended first) counts as late by
         t_end - its due time, and in "missing"."""
-        start, T = self.start, self.T
         first, last = dict(self.first.times), dict(self.last.times)
+        start, T = first.get(0, self.start), self.T
         ks = range(max(1, math.ceil((t0 - start) / T)), math.floor((t1 - start) / T) + 1)
         jitter = sorted(abs(first[k] - (start + k * T)) if k in first
                         else t_end - (start + k * T) for k in ks)
@@ -377,8 +378,9 @@ class Vehicle:
     def earliest(self) -> float:
         """min over k >= 1 of (wall time of point k - (start + k T)): the master never
         wakes early, so this is >= 0 and small (the wake-up latency) if start is right."""
-        return min(w - (self.start + k * self.T) for k, w in dict(self.first.times).items()
-                   if k >= 1)
+        first = dict(self.first.times)
+        start = first.get(0, self.start)
+        return min(w - (start + k * self.T) for k, w in first.items() if k >= 1)
 
     def udp_drops(self) -> int | None:
         """The kernel's drop count of the vehicle's socket (Linux), or None."""
