@@ -100,6 +100,9 @@ class Master:
                             for c in self.connections]
         self._compile()
         self.k = 0
+        #: paced runs: perf_counter() time at which the next communication point is due
+        #: (threads beside the master, such as the MAVLink receiver, keep out of its way)
+        self.next_due: float | None = None
         self.commands: queue.SimpleQueue[Callable[[Master], None]] = queue.SimpleQueue()
         self._stop_requested: str | None = None
 
@@ -228,6 +231,7 @@ class Master:
                 k += 1
                 if period:
                     deadline = pace0 + k * period
+                    self.next_due = deadline
                     now = time.perf_counter()
                     if now > deadline:  # the step's work ended after the next point was due
                         result.deadline_misses += 1

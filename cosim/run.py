@@ -36,8 +36,9 @@ class Recorder(Observer):
     and at the end, whatever the end), and keeps the columns for the summary."""
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
-                 flush_every: int = 1):
+                 flush_every: int = 1, keep: bool = True):
         self.path = path
+        self.keep = keep  # False: the file only (a long live session's memory stays flat)
         self.columns = columns
         self.flush_every = flush_every
         self.data: dict[str, list[float]] = {"time": [], **{c: [] for c in columns}}
@@ -58,9 +59,10 @@ class Recorder(Observer):
 
     def on_step(self, master: Master, k: int, t: float) -> None:
         row = [u.outputs[i] for u, i in self._ports]
-        self.data["time"].append(t)
-        for name, v in zip(self.columns, row, strict=True):
-            self.data[name].append(v)
+        if self.keep:
+            self.data["time"].append(t)
+            for name, v in zip(self.columns, row, strict=True):
+                self.data[name].append(v)
         f = self._file
         if f is not None:
             # numbers only (repr round-trips floats exactly): no quoting needed

@@ -45,6 +45,13 @@ READ_ONLY = frozenset({"HEARTBEAT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST",
                        "MISSION_REQUEST_LIST", "REQUEST_DATA_STREAM"})
 STEP_BUDGET_MESSAGES = 400
 STEP_BUDGET_S = 0.004
+#: The receiver and the sender keep quiet from QUIET_BEFORE before a paced communication
+#: point is due to QUIET_AFTER after: the master thread then wakes to a free interpreter
+#: (under a flood the receiver would otherwise hold it), and the kernel buffers the
+#: datagrams meanwhile.
+QUIET_BEFORE = 0.0015
+QUIET_AFTER = 0.0015
+RECEIVE_BATCH = 25
 
 # PX4 custom modes: custom_mode = main << 16 | sub << 24
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6,
@@ -267,11 +274,22 @@ class MavlinkBridge(Observer):
             self.tlog.close()
 
     # ---- threads -------------------------------------------------------------------
+    def _quiet(self) -> None:
+        """Sleep through the quiet window around the master's next point, if in it."""
+        due = getattr(self.master, "next_due", None)
+        if due is None:
+            return
+        now = time.perf_counter()
+        if due - QUIET_BEFORE <= now < due + QUIET_AFTER:
+            time.sleep(due + QUIET_AFTER - now)
+
     def _receiver(self) -> None:
         while not self._stop.is_set():
             idle = True
             for link in self.links:
-                for _ in range(2000):  # bounded per pass, so one flooding link cannot starve
+                for i in range(2000):  # bounded per pass, so one flooding link cannot starve
+                    if i % RECEIVE_BATCH == 0:
+                        self._quiet()
                     try:
                         msg = link.conn.recv_match(blocking=False)
                     except Exception:
@@ -320,6 +338,7 @@ class MavlinkBridge(Observer):
         next_hb = time.monotonic()
         last: dict[str, float] = {}
         while not self._stop.is_set():
+            self._quiet()
             now = time.monotonic()
             if now >= next_hb:
                 self._broadcast(self._heartbeat())

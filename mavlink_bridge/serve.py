@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from quadcosim.cosim.master import Master
-from quadcosim.cosim.run import Recorder, summarize
+from quadcosim.cosim.run import Recorder
 from quadcosim.cosim.scenario import Scenario
 
 from .bridge import DEFAULT_HOME, MavlinkBridge
@@ -35,7 +35,8 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
                    realtime: float = 1.0, signing_key: bytes | None = None,
                    stop_after: float | None = None, on_ready=None):
     """Run until SIGINT/SIGTERM (or ``stop_after`` wall-clock seconds): the vehicle
-    starts on the ground, disarmed, at the scenario's initial x, y."""
+    starts on the ground, disarmed, at the scenario's initial x, y. Returns the
+    RunResult and the bridge; results.csv and the .tlog are in out_dir."""
     i = scenario.initial
     scenario = scenario.model_copy(update={
         "initial": i.model_copy(update={"z": 0.0, "theta": 0.0, "phi": 0.0}),
@@ -47,7 +48,7 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bridge = MavlinkBridge(urls, home=home, autopilot=autopilot,
                            tlog=out / f"{scenario.name}-{stamp}.tlog", signing_key=signing_key)
-    recorder = Recorder(out / "results.csv", flush_every=14)
+    recorder = Recorder(out / "results.csv", flush_every=14, keep=False)
     master = Master(units, conns, step=scenario.simulation.T, observers=[recorder, bridge],
                     realtime=realtime)
     stop_requests = []
@@ -83,5 +84,4 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
             timer.cancel()
         for sig, h in old.items():
             signal.signal(sig, h)
-    summary = summarize(recorder.data, scenario, result)
-    return result, summary, bridge
+    return result, bridge

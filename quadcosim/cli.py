@@ -99,7 +99,7 @@ def _serve(args: argparse.Namespace) -> int:
     urls = args.mavlink or DEFAULT_URLS
     out = args.out or f"results/{scenario.name}-serve"
     print(f"serving {scenario.name} on {', '.join(urls)} (Ctrl-C to stop)", flush=True)
-    result, summary, bridge = serve_scenario(
+    result, _bridge = serve_scenario(
         scenario, urls, home=home, autopilot=args.autopilot, out_dir=out,
         realtime=args.realtime, signing_key=key, stop_after=args.duration)
     print(f"stopped at t = {result.t_end:.2f} s: {result.reason or result.status}; "
