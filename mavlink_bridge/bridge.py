@@ -834,43 +834,39 @@ class MavlinkBridge(Observer):
             self._switch_mode(mode)
 
     # setpoints
-    def _on_set_position_target_local_ned(self, link, msg):
+    def _offboard_target(self, msg) -> bool:
+        """Whether a position setpoint is to be looked at (offboard mode, position used)."""
         if self.mode != "offboard":
             self.counters["setpoint_not_offboard"] += 1
-            return
-        if msg.type_mask & 0b111:  # position ignored: only position setpoints are used
-            return
-        vals = (msg.x, msg.y, msg.z)
-        if not all(math.isfinite(v) for v in vals):
+            return False
+        return not msg.type_mask & 0b111  # only position setpoints are used
+
+    def _hold_setpoint(self, x: float, y: float, z: float, psi: float) -> None:
+        """Hold a setpoint (paper's frame), unless it is not finite or out of range."""
+        if not all(math.isfinite(v) for v in (x, y, z, psi)):
             self.statustext("setpoint rejected: not finite", mavlink.MAV_SEVERITY_WARNING)
-            return
-        x, y, z = frames.paper_from_ned(*vals)
-        if z < 0 or z > 100 or math.hypot(x, y) > 1000:
+        elif z < 0 or z > 100 or math.hypot(x, y) > 1000:
             self.statustext("setpoint rejected: out of range", mavlink.MAV_SEVERITY_WARNING)
+        else:
+            self.reference.reference = Hold(x, y, z, psi)
+
+    def _on_set_position_target_local_ned(self, link, msg):
+        if not self._offboard_target(msg):
             return
+        x, y, z = frames.paper_from_ned(msg.x, msg.y, msg.z)
         psi = self.snapshot.psi if msg.type_mask & 1024 or not math.isfinite(msg.yaw) \
             else frames.yaw_to_psi(msg.yaw)
-        self.reference.reference = Hold(x, y, z, psi)
+        self._hold_setpoint(x, y, z, psi)
 
     def _on_set_position_target_global_int(self, link, msg):
-        if self.mode != "offboard":
-            self.counters["setpoint_not_offboard"] += 1
-            return
-        if msg.type_mask & 0b111:
+        if not self._offboard_target(msg):
             return
         alt = msg.alt
         if msg.coordinate_frame in (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                     mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT):
             alt += self.home[2]
-        if not math.isfinite(alt):
-            self.statustext("setpoint rejected: not finite", mavlink.MAV_SEVERITY_WARNING)
-            return
         n, e, d = frames.ned_from_global(self.home, msg.lat_int / 1e7, msg.lon_int / 1e7, alt)
-        x, y, z = frames.paper_from_ned(n, e, d)
-        if z < 0 or z > 100 or math.hypot(x, y) > 1000:
-            self.statustext("setpoint rejected: out of range", mavlink.MAV_SEVERITY_WARNING)
-            return
-        self.reference.reference = Hold(x, y, z, self.snapshot.psi)
+        self._hold_setpoint(*frames.paper_from_ned(n, e, d), self.snapshot.psi)
 
     # joystick
     def _on_manual_control(self, link, msg):
