@@ -27,6 +27,9 @@ from fractions import Fraction
 
 from .units import UnitFailure, check_finite
 
+#: Paced runs sleep until this long before a communication point is due, then spin.
+SPIN_S = 0.0015
+
 
 class ConnectionError_(ValueError):
     """A connection names a unit or variable that does not exist."""
@@ -236,7 +239,12 @@ class Master:
                     if now > deadline:  # the step's work ended after the next point was due
                         result.deadline_misses += 1
                     else:
-                        time.sleep(deadline - now)
+                        # sleep, then spin the last SPIN_S: waking from a sleep on an idle
+                        # (virtual) machine can take milliseconds; the spin costs ~2% CPU
+                        if deadline - now > SPIN_S:
+                            time.sleep(deadline - now - SPIN_S)
+                        while time.perf_counter() < deadline:
+                            pass
         except UnitFailure as e:
             result.status, result.reason, result.failure = "failed", str(e), e
         except KeyboardInterrupt:
