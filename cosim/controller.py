@@ -52,6 +52,14 @@ class Gains:
                                 f"{2 * M[i + 1]:g}, {eq}"))
         return out
 
+    def as_mapping(self) -> dict[str, float]:
+        """Flat names a_z1, ..., M_theta1..4, M_phi1..4 (the inverse of
+        :func:`gains_from_mapping`)."""
+        return {"a_z1": self.a_z1, "a_z2": self.a_z2, "a_psi1": self.a_psi1,
+                "a_psi2": self.a_psi2,
+                **{f"M_theta{i + 1}": m for i, m in enumerate(self.M_theta)},
+                **{f"M_phi{i + 1}": m for i, m in enumerate(self.M_phi)}}
+
     def check(self) -> None:
         """Raise ValueError with the first of :meth:`problems`, if any."""
         found = self.problems()

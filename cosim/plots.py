@@ -142,6 +142,21 @@ def _new_figure(size: tuple[float, float], nrows: int):
     return fig, axes
 
 
+def _finish(fig, axes, t, n: int, title: str, legend: bool) -> None:
+    """Title, time range and (figure 4) the shared legend; "no data" for an empty run."""
+    if n == 0:
+        _no_data(fig, axes)
+        fig.suptitle(title + " - no data")
+    else:
+        if n > 1 and t[-1] > t[0]:
+            axes[0].set_xlim(t[0], t[-1])
+        fig.suptitle(title)
+        if legend:
+            handles, labels = axes[0].get_legend_handles_labels()
+            fig.legend(handles, labels, loc="outside lower center", ncol=2, frameon=False)
+    fig.align_ylabels(axes)
+
+
 def _no_data(fig, axes) -> None:
     for ax in axes:
         ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center", va="center",
@@ -177,16 +192,7 @@ def build_figure4(results: Results, title: str | None = None) -> Figure:
                 marker=marker, label="measured", gid=f"{col}:measured")
         ax.plot(t, ref_data, ":", color="C3", linewidth=1.5, marker=marker,
                 label="reference", gid=f"{col}:reference")
-    if n == 0:
-        _no_data(fig, axes)
-        fig.suptitle(_title(title, _FIG4_CAPTION) + " - no data")
-    else:
-        if n > 1 and t[-1] > t[0]:
-            axes[0].set_xlim(t[0], t[-1])
-        fig.suptitle(_title(title, _FIG4_CAPTION))
-        handles, labels = axes[0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="outside lower center", ncol=2, frameon=False)
-    fig.align_ylabels(axes)
+    _finish(fig, axes, t, n, _title(title, _FIG4_CAPTION), legend=True)
     return fig
 
 
@@ -236,14 +242,7 @@ def build_figure5(results: Results, title: str | None = None,
                            label=f"saturation $\\pm M_1$ = $\\pm${m:g}" if sign > 0 else None,
                            gid=f"{col}:saturation")
             ax.legend(loc="upper right", fontsize="small", frameon=False)
-    if n == 0:
-        _no_data(fig, axes)
-        fig.suptitle(_title(title, _FIG5_CAPTION) + " - no data")
-    else:
-        if n > 1 and t[-1] > t[0]:
-            axes[0].set_xlim(t[0], t[-1])
-        fig.suptitle(_title(title, _FIG5_CAPTION))
-    fig.align_ylabels(axes)
+    _finish(fig, axes, t, n, _title(title, _FIG5_CAPTION), legend=False)
     return fig
 
 

@@ -423,8 +423,4 @@ def load(path: str | Path, overrides: list[str] | None = None,
     return scenario
 
 
-def finite(x: float) -> bool:
-    return math.isfinite(x)
-
-
 __all__ = ["AXES", "Scenario", "ScenarioError", "load", "parse_assignment"]

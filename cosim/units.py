@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import random
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -74,8 +75,6 @@ class PlantUnit:
 
 def _variable_in(err) -> str | None:
     """The variable that an FMU message names, if any."""
-    import re
-
     text = str(err)
     m = re.search(r"(?:state |fmi2SetReal: )(\w+)", text)
     return m.group(1) if m else None

@@ -28,7 +28,7 @@ from pathlib import Path
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from quadcosim.cosim.controller import Gains
+from quadcosim.cosim.controller import gains_from_mapping
 from quadcosim.cosim.master import Master, Observer, RunResult
 from quadcosim.cosim.reference import Hold, Waypoints
 
@@ -215,6 +215,7 @@ class MavlinkBridge(Observer):
         self.manual = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
         self._ground_since: float | None = None
         self._after_ack: list = []
+        self._wire_cache: tuple | None = None
         self._text_id = 0
         self._loiter_until: float | None = None
         self.statustexts: list[str] = []  # the latest texts (bounded, see statustext)
@@ -225,12 +226,8 @@ class MavlinkBridge(Observer):
         self.controller = master.by_name["controller"]
         self.reference = master.by_name["reference"]
         self.plant = master.by_name["plant"]
-        c = self.controller
-        gains = {"a_z1": c.gains.a_z1, "a_z2": c.gains.a_z2, "a_psi1": c.gains.a_psi1,
-                 "a_psi2": c.gains.a_psi2,
-                 **{f"M_theta{i + 1}": c.gains.M_theta[i] for i in range(4)},
-                 **{f"M_phi{i + 1}": c.gains.M_phi[i] for i in range(4)}}
-        self.params = ParamStore(specs(_Obj(gains)), _check_gains)
+        self.params = ParamStore(specs(self.controller.gains.as_mapping()),
+                                 lambda g: gains_from_mapping(g).check())
         self.controller.armed = self.armed
         tlog = TlogWriter(self.tlog_path) if self.tlog_path else None
         self.tlog = tlog
@@ -396,14 +393,25 @@ class MavlinkBridge(Observer):
     def _time_boot_ms(self) -> int:
         return int((time.monotonic() - self._start_wall) * 1000) & 0xFFFFFFFF
 
+    def _wire(self, s: Snapshot) -> tuple:
+        """The snapshot in MAVLink's frames, converted once per snapshot (the streams ask
+        for it far more often than it changes): (n, e, d), (vn, ve, vd), (lat, lon, alt),
+        (roll, pitch, yaw), FRD body rates."""
+        cached = self._wire_cache
+        if cached is not None and cached[0] is s:
+            return cached[1]
+        n, e, d = frames.ned_from_paper(s.x, s.y, s.z)
+        w = ((n, e, d), frames.ned_from_paper(s.vx, s.vy, s.vz),
+             frames.global_from_ned(self.home, n, e, d),
+             frames.attitude_ned(s.psi, s.theta, s.phi), frames.body_rates_frd(s.p, s.q, s.r))
+        self._wire_cache = (s, w)
+        return w
+
     def _telemetry(self, name: str) -> list:
         s = self.snapshot
         tb = self._time_boot_ms()
-        n, e, d = frames.ned_from_paper(s.x, s.y, s.z)
-        vn, ve, vd = frames.ned_from_paper(s.vx, s.vy, s.vz)
-        lat, lon, alt = frames.global_from_ned(self.home, n, e, d)
-        roll, pitch, yaw = frames.attitude_ned(s.psi, s.theta, s.phi)
-        prate, qrate, rrate = frames.body_rates_frd(s.p, s.q, s.r)
+        (n, e, d), (vn, ve, vd), (lat, lon, alt), (roll, pitch, yaw), \
+            (prate, qrate, rrate) = self._wire(s)
         if name == "ATTITUDE":
             return [mavlink.MAVLink_attitude_message(tb, roll, pitch, yaw, prate, qrate, rrate)]
         if name == "ATTITUDE_QUATERNION":
@@ -649,7 +657,8 @@ class MavlinkBridge(Observer):
         if reason is not None:
             self.statustext(f"param rejected: {reason}", mavlink.MAV_SEVERITY_WARNING)
         elif name in GAIN_KEYS:
-            self.controller.set_gains(_gains_from(self.params.values))
+            v = self.params.values
+            self.controller.set_gains(gains_from_mapping({GAIN_KEYS[k]: v[k] for k in GAIN_KEYS}))
         self._broadcast(self._param_value(name))
         if reason is not None:  # the value kept (above), and why (PARAM_ERROR, as PX4 does)
             link.send(mavlink.MAVLink_param_error_message(
@@ -1044,24 +1053,6 @@ class MavlinkBridge(Observer):
             self._mission_done()
         else:
             self._start_mission()
-
-
-class _Obj:
-    def __init__(self, d):
-        self.__dict__.update(d)
-
-
-def _gains_from(values: dict) -> Gains:
-    g = {GAIN_KEYS[k]: values[k] for k in GAIN_KEYS}
-    return Gains(g["a_z1"], g["a_z2"], g["a_psi1"], g["a_psi2"],
-                 tuple(g[f"M_theta{i}"] for i in range(1, 5)),
-                 tuple(g[f"M_phi{i}"] for i in range(1, 5)))
-
-
-def _check_gains(g: dict) -> None:
-    Gains(g["a_z1"], g["a_z2"], g["a_psi1"], g["a_psi2"],
-          tuple(g[f"M_theta{i}"] for i in range(1, 5)),
-          tuple(g[f"M_phi{i}"] for i in range(1, 5))).check()
 
 
 COMMANDS = {

@@ -42,12 +42,12 @@ GAIN_KEYS = {
 }
 
 
-def specs(controller) -> list[ParamSpec]:
-    """The parameter table, with the gains' defaults from a scenario's [controller]."""
-    gains = [_gain(name, getattr(controller, key),
+def specs(gains: dict[str, float]) -> list[ParamSpec]:
+    """The parameter table, with the gains' defaults (flat names, Gains.as_mapping())."""
+    gain_specs = [_gain(name, gains[key],
                    f"{key} of the paper's law ((25), (26), (61), (66))")
              for name, key in GAIN_KEYS.items()]
-    return gains + [
+    return gain_specs + [
         ParamSpec("MIS_TAKEOFF_ALT", REAL32, 0.5, 0.05, 20.0,
                   "Takeoff altitude above home [m] (NAV_TAKEOFF without altitude)"),
         ParamSpec("QC_MIS_SPEED", REAL32, 0.3, 0.01, 5.0,

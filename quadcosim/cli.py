@@ -163,9 +163,7 @@ def _analyze(args: argparse.Namespace) -> int:
     from quadcosim.cosim.analysis import format_report, pole_placement_gains, report
 
     c = scenario.controller
-    gains = {k: getattr(c, k) for k in ("a_z1", "a_z2", "a_psi1", "a_psi2")}
-    gains.update({f"M_{a}{i}": getattr(c, f"M_{a}{i}") for a in ("theta", "phi")
-                  for i in range(1, 5)})
+    gains = c.gains().as_mapping()
     rep = report(gains, c.mass, T=float(scenario.simulation.T), g=c.g)
     print(format_report(rep))
     poles = tuple(args.poles)
