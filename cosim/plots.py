@@ -280,3 +280,65 @@ def write_figures(results_csv: str | Path, out_dir: str | Path, title: str | Non
     figure4(results, paths[0], title)
     figure5(results, paths[1], title, saturation)
     return paths
+
+
+# ---- sweeps --------------------------------------------------------------------------
+
+def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Path) -> list[Path]:
+    """``success.png`` (the success rate over each swept axis, runs per bar written on it)
+    and ``settle_time.png`` (the settle times of the runs that settled), from a sweep's
+    summary (``by_axis``) and table rows."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out_dir = Path(out_dir)
+    by_axis = summary["by_axis"]
+    n = max(len(by_axis), 1)
+    ncols = min(n, 3)
+    nrows = math.ceil(n / ncols)
+    fig = Figure(figsize=(4.0 * ncols, 3.0 * nrows + 0.6), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (key, bins) in zip(axes, by_axis.items(), strict=False):
+        rates = [np.nan if b["success_rate"] is None else 100 * b["success_rate"]
+                 for b in bins]
+        if bins and "value" in bins[0]:
+            pos = np.arange(len(bins))
+            ax.bar(pos, rates, color="tab:green", width=0.7)
+            ax.set_xticks(pos, [b["value"] for b in bins], rotation=30, fontsize=8)
+        else:
+            pos = np.array([(b["low"] + b["high"]) / 2 for b in bins])
+            width = [0.9 * (b["high"] - b["low"]) for b in bins]
+            ax.bar(pos, rates, width=width, color="tab:green")
+        for x, r, b in zip(pos, rates, bins, strict=True):
+            ax.annotate(str(b["runs"]), (x, 0 if np.isnan(r) else r), ha="center",
+                        va="bottom", fontsize=7, xytext=(0, 2), textcoords="offset points")
+        ax.set_ylim(0, 110)
+        ax.set_xlabel(key)
+        ax.set_ylabel("passed [%]")
+        ax.grid(True, axis="y", linewidth=0.5, alpha=0.4)
+    for ax in axes[len(by_axis):]:
+        ax.set_visible(False)
+    rate = summary["success_rate"]
+    fig.suptitle(f"{summary['sweep']}: {summary['passed']} of {summary['done']} runs passed"
+                 + (f" ({100 * rate:.1f} %)" if rate is not None else "")
+                 + "; numbers: runs per bar")
+    paths = [_save(fig, out_dir / "success.png")]
+
+    fig = Figure(figsize=(6.0, 4.0), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    settle = [r["settle_time"] for r in rows if r["settle_time"] is not None]
+    if settle:
+        ax.hist(settle, bins=min(30, max(5, len(settle) // 5)), color="tab:blue")
+    else:
+        ax.text(0.5, 0.5, "no run settled", ha="center", va="center",
+                transform=ax.transAxes)
+    ax.set_xlabel("settle time [s]")
+    ax.set_ylabel("runs")
+    ax.grid(True, linewidth=0.5, alpha=0.4)
+    never = len(rows) - len(settle)
+    fig.suptitle(f"{summary['sweep']}: settle time of {len(settle)} runs; "
+                 f"{never} never settled")
+    paths.append(_save(fig, out_dir / "settle_time.png"))
+    return paths

@@ -133,7 +133,12 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
             for i in range(n)]
     psi_err = [abs(math.remainder(data["psi"][i] - data["psi_ref"][i], 2 * math.pi))
                for i in range(n)]
-    settled = [err[i] <= tol and psi_err[i] <= psi_tol for i in range(n)]
+    z_tol = exp.z_tolerance if exp else None
+    if z_tol is None:
+        settled = [err[i] <= tol and psi_err[i] <= psi_tol for i in range(n)]
+    else:  # horizontal within tol, altitude within its own band
+        settled = [herr[i] <= tol and abs(data["z"][i] - data["z_ref"][i]) <= z_tol
+                   and psi_err[i] <= psi_tol for i in range(n)]
     c = scenario.controller
 
     def peak(name):
@@ -157,7 +162,7 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
         "t_end": result.t_end,
         "step": T,
         "settle_time": _last_violation(t, settled),
-        "settle_tolerance": {"position": tol, "psi": psi_tol},
+        "settle_tolerance": {"position": tol, "psi": psi_tol, "z": z_tol},
         "final_error": err[-1] if n else None,
         "final_psi_error": psi_err[-1] if n else None,
         "max_tracking_error": max(tracking, default=None),

@@ -259,7 +259,8 @@ class Expect(_Strict):
     """Pass/fail criteria that ``quadcosim verify`` checks."""
 
     settle_time: Positive | None = None  # within tolerance (and psi_tolerance) from then on
-    tolerance: Positive = 0.02  # position error [m]
+    tolerance: Positive = 0.02  # position error [m] (horizontal, if z_tolerance is given)
+    z_tolerance: Positive | None = None  # altitude band for settling [m] (default: 3-D)
     psi_tolerance: Positive = 0.01  # [rad]
     final_error: Positive | None = None  # position error at the end [m]
     max_abs_theta: Positive | None = None
@@ -395,7 +396,7 @@ def load(path: str | Path, overrides: list[str] | None = None,
     path = Path(path)
     source = str(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ScenarioError([f"{source}: no such file"]) from None
     except IsADirectoryError:
@@ -405,13 +406,22 @@ def load(path: str | Path, overrides: list[str] | None = None,
     except UnicodeDecodeError as e:
         raise ScenarioError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start})"]) \
             from None
+    return loads(text, source, overrides, stop_time=stop_time, name=path.stem)
+
+
+def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = None, *,
+          stop_time: float | None = None, name: str | None = None) -> Scenario:
+    """Validate a scenario given as TOML text (``source`` names it in the errors; ``name``
+    is used when the text has none)."""
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError([f"{source}: not valid TOML: {e}"]) from None
-    for text in overrides or ():
-        _set_dotted(data, *parse_assignment(text))
+    for assignment in overrides or ():
+        _set_dotted(data, *parse_assignment(assignment))
     if stop_time is not None:
         _set_dotted(data, "simulation.stop_time", stop_time)
-    data.setdefault("name", path.stem)
+    data.setdefault("name", name or Path(source).stem)
     try:
         scenario = Scenario.model_validate(data)
     except ValidationError as e:
@@ -423,4 +433,4 @@ def load(path: str | Path, overrides: list[str] | None = None,
     return scenario
 
 
-__all__ = ["AXES", "Scenario", "ScenarioError", "load", "parse_assignment"]
+__all__ = ["AXES", "Scenario", "ScenarioError", "load", "loads", "parse_assignment"]

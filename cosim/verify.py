@@ -48,7 +48,9 @@ def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
 
     if exp.settle_time is not None:
         tol = summary["settle_tolerance"]
-        le(f"settle time (within {tol['position']:g} m, {tol['psi']:g} rad) [s]",
+        band = f"{tol['position']:g} m" if tol.get("z") is None else \
+            f"{tol['position']:g} m horizontally, {tol['z']:g} m in z"
+        le(f"settle time (within {band}, {tol['psi']:g} rad) [s]",
            summary["settle_time"], exp.settle_time)
     if exp.final_error is not None:
         le("final position error [m]", summary["final_error"], exp.final_error)

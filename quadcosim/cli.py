@@ -115,12 +115,16 @@ def _verify(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from quadcosim.cosim.run import run_scenario
+    from quadcosim.cosim.sweep import is_sweep_spec
     from quadcosim.cosim.verify import evaluate, format_table, write_junit
 
     paths = []
     for p in args.scenarios:
         p = Path(p)
-        paths += sorted(p.glob("*.toml")) if p.is_dir() else [p]
+        if p.is_dir():  # a folder's sweep specs are for `quadcosim sweep`
+            paths += [f for f in sorted(p.glob("*.toml")) if not is_sweep_spec(f)]
+        else:
+            paths.append(p)
     scenarios, bad = [], False
     for p in paths:
         s = _load(p, args)
@@ -152,6 +156,59 @@ def _verify(args: argparse.Namespace) -> int:
     failed = sum(not c.passed for c in checks)
     print(f"{len(checks) - failed} passed, {failed} failed")
     return 1 if failed else 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from quadcosim.cosim.sweep import SpecError, SweepInterrupted, load_spec, run_sweep
+
+    if args.workers is not None and args.workers < 1:
+        print("quadcosim: sweep: --workers must be >= 1", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.scheduler:
+        print("quadcosim: sweep: --workers is for the local pool; a --scheduler's cluster "
+              "has its own workers", file=sys.stderr)
+        return 2
+    try:
+        sweep = load_spec(args.spec, seed=args.seed, samples=args.samples)
+        out = args.out or f"results/sweeps/{sweep.name}"
+        where = f"the Dask cluster at {args.scheduler}" if args.scheduler else \
+            f"{args.workers or 'all'} local worker(s)"
+        print(f"{sweep.name}: {len(sweep.runs)} runs of {sweep.base_path} on {where}, "
+              f"into {out}", flush=True)
+        output = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler,
+                           progress=False if args.no_progress else None,
+                           figures=not args.no_figures)
+    except SpecError as e:
+        for line in e.lines:
+            print(f"quadcosim: {line}", file=sys.stderr)
+        return 2
+    except SweepInterrupted as e:
+        o = e.output
+        print(f"interrupted: {len(o.rows)} of {o.summary['planned']} runs done (kept in "
+              f"{out}); run the same command again to do the rest", file=sys.stderr)
+        return 130
+    s = output.summary
+    rate = s["success_rate"]
+    print(f"{output.executed} runs done, {output.reused} found done in {out}; "
+          f"passed {s['passed']} of {s['done']}"
+          + (f" ({100 * rate:.1f} %)" if rate is not None else "")
+          + f"; unit failures {s['unit_failures']}, errors {s['errors']}"
+          + (f"; {s['runs_per_second']:.1f} runs/s" if s["runs_per_second"] else ""))
+    d = s["settle_time"]["distribution"]
+    if d:
+        print(f"  settle time: median {d['median']:.2f} s, p95 {d['p95']:.2f} s, "
+              f"max {d['max']:.2f} s; {s['settle_time']['never_settled']} never settled")
+    for w in s["worst"][:3]:
+        if not w["passed"]:
+            print(f"  worst: run {w['run']}: {w['error'] or w['checks_failed']}\n"
+                  f"    {w['command']}")
+    for f in output.files:
+        print(f"  wrote {f}")
+    if s["meets_expectation"] is False:
+        print(f"quadcosim: sweep: success rate {rate:.3f} is below the expected "
+              f"{s['expected_success_rate']:g}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _analyze(args: argparse.Namespace) -> int:
@@ -241,6 +298,24 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a key in every scenario (repeatable)")
     v.set_defaults(func=_verify)
+
+    w = sub.add_parser("sweep", help="many runs of a scenario over grids or distributions "
+                                     "(a local pool or a Dask cluster): a table, a summary")
+    w.add_argument("spec", help="a sweep spec (TOML), e.g. scenarios/robustness.toml")
+    w.add_argument("--out", metavar="DIR",
+                   help="output folder (default results/sweeps/NAME); rerunning into it "
+                        "skips the runs already done")
+    w.add_argument("--workers", type=int, metavar="N",
+                   help="local worker processes (default: this machine's cores)")
+    w.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing dask.distributed cluster, e.g. "
+                        "tcp://127.0.0.1:8786")
+    w.add_argument("--seed", type=int, help="override the spec's seed")
+    w.add_argument("--samples", type=int, metavar="N", help="override the spec's samples")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w.add_argument("--no-figures", action="store_true",
+                   help="skip success.png and settle_time.png")
+    w.set_defaults(func=_sweep)
 
     a = sub.add_parser("analyze", help="linearised loops of a scenario (python-control): "
                                        "poles, discrete loop at T, margins, SI gains")

@@ -24,7 +24,7 @@ from quadcosim.cosim.verify import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-SCENARIO_FILES = sorted(SCENARIOS.glob("*.toml"))
+SCENARIO_FILES = sorted(p for p in SCENARIOS.glob("*.toml") if p.stem != "robustness")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SUMMARY_LINE = re.compile(r"^(\d+) passed, (\d+) failed$", re.M)
 
@@ -48,10 +48,10 @@ def read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
 
 # ---- the gate ------------------------------------------------------------------------
 
-def test_the_seven_scenarios_are_shipped():
+def test_the_scenarios_are_shipped():
     assert {p.stem for p in SCENARIO_FILES} == {
         "hover", "tracking", "paper-gains", "gust", "uncertain-mass", "noisy-sensor",
-        "manual-yaw"}
+        "manual-yaw", "robust-hover"}
     for p in SCENARIO_FILES:
         assert load(p).expect is not None, f"{p.name} has no [expect] table"
 
@@ -111,6 +111,10 @@ BROKEN = {
     "uncertain-mass": (["plant.mass=0.75"], "final position error [m]", set()),
     # 1 cm of position noise instead of 2 mm: the hover wanders by more than 3 cm
     "noisy-sensor": (["sensor.noise_position=0.01"], "tracking error after 15 s [m]", set()),
+    # 73 percent heavier than the model: the static altitude offset (0.9 - 0.52) g / a_z2
+    # = 0.93 m leaves the 0.85 m band
+    "robust-hover": (["plant.mass=0.9"], "final position error [m]",
+                     {"settle time (within 0.02 m horizontally, 0.85 m in z, 0.01 rad) [s]"}),
     # a yaw loop 40 times softer: psi is not back within 0.01 rad by t = 22 s
     "manual-yaw": (["controller.a_psi2=0.1"], "settle time (within 0.02 m, 0.01 rad) [s]",
                    set()),
