@@ -1,0 +1,429 @@
+"""Sweeps (``quadcosim sweep``): the plan a spec describes, the same table from the local
+pool and from a real dask.distributed cluster, worker processes killed mid-sweep, an
+interrupted sweep resumed, failures as rows, and the physics of the table (the static
+altitude offset of (24)-(25) under mass and thrust uncertainty).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from quadcosim.cosim.scenario import load, parse_assignment
+from quadcosim.cosim.sweep import SpecError, Store, load_spec, run_sweep, toml_value
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = ROOT / "scenarios" / "robust-hover.toml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+SMALL = """
+name = "small"
+scenario = "{base}"
+seed = 5
+samples = 6
+
+[set]
+"simulation.stop_time" = 10.0
+
+[axes]
+"plant.mass" = {{ values = [0.45, 0.6] }}
+"plant.k" = {{ uniform = [0.8, 1.2], relative = true }}
+"initial.x" = {{ uniform = [-0.5, 0.5] }}
+"sensor.noise_position" = {{ uniform = [0.0, 0.002] }}
+"sensor.seed" = {{ integers = [0, 1000] }}
+"""
+
+
+def write_spec(folder: Path, text: str = SMALL, name: str = "spec.toml", **fmt) -> Path:
+    path = folder / name
+    path.write_text(text.format(base=BASE.as_posix(), **fmt))
+    return path
+
+
+def cli(*args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "quadcosim.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, cwd=cwd)
+
+
+def table(folder: Path):
+    return pq.read_table(folder / "runs.parquet")
+
+
+def same_table(a: Path, b: Path) -> None:
+    ta, tb = table(a), table(b)
+    assert ta.schema.equals(tb.schema)
+    assert ta.equals(tb), "the Parquet tables differ"
+    assert (a / "runs.csv").read_bytes() == (b / "runs.csv").read_bytes()
+
+
+def jsonl_keys(folder: Path) -> list[str]:
+    return [json.loads(line)["key"] for line in
+            (folder / "runs.jsonl").read_text().splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory, fmu_path):
+    """The small sweep on a local pool of two processes: the reference table."""
+    folder = tmp_path_factory.mktemp("sweep")
+    sweep = load_spec(write_spec(folder))
+    out = run_sweep(sweep, folder / "local", workers=2, progress=False)
+    return sweep, folder / "local", out
+
+
+def _cluster():
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                        host="127.0.0.1", dashboard_address=None)
+
+
+# ---- the plan ------------------------------------------------------------------------
+
+def test_the_plan_crosses_the_grid_with_the_same_samples(tmp_path, fmu_path):
+    sweep = load_spec(write_spec(tmp_path))
+    assert len(sweep.runs) == 2 * 6
+    assert [r.index for r in sweep.runs] == list(range(12))
+    assert len({r.key for r in sweep.runs}) == 12
+    first, second = sweep.runs[:6], sweep.runs[6:]
+    assert {r.values["plant.mass"] for r in first} == {0.45}
+    assert {r.values["plant.mass"] for r in second} == {0.6}
+    for a, b in zip(first, second, strict=True):  # common random numbers
+        assert {k: v for k, v in a.values.items() if k != "plant.mass"} == \
+               {k: v for k, v in b.values.items() if k != "plant.mass"}
+    for r in sweep.runs:
+        k = r.values["plant.k"] / 2.98e-6  # relative to the FMU's default k
+        assert 0.8 <= k <= 1.2
+        assert -0.5 <= r.values["initial.x"] <= 0.5
+        assert isinstance(r.values["sensor.seed"], int) and 0 <= r.values["sensor.seed"] <= 1000
+        # every run is the base scenario with its overrides, as `quadcosim run --set` reads
+        s = load(BASE, list(r.overrides))
+        assert s.plant.mass == r.values["plant.mass"] and s.plant.k == r.values["plant.k"]
+        assert s.simulation.stop_time == 10.0
+
+
+def test_the_plan_is_reproducible_and_extends_without_moving_runs(tmp_path, fmu_path):
+    spec = write_spec(tmp_path)
+    a, b = load_spec(spec), load_spec(spec)
+    assert [(r.key, r.values) for r in a.runs] == [(r.key, r.values) for r in b.runs]
+    other = load_spec(spec, seed=6)
+    assert not {r.key for r in a.runs} & {r.key for r in other.runs}
+    more = load_spec(spec, samples=9)
+    assert {r.key for r in a.runs} < {r.key for r in more.runs}
+    # an added axis leaves the draws of the others where they were
+    extra = write_spec(tmp_path, SMALL + '"initial.y" = {{ normal = [0.0, 0.1] }}\n',
+                       name="extra.toml")
+    for r, e in zip(a.runs, load_spec(extra).runs, strict=True):
+        assert {k: e.values[k] for k in r.values} == r.values
+
+
+def test_sampled_axes_follow_their_distributions(tmp_path, fmu_path):
+    spec = write_spec(tmp_path, """
+scenario = "{base}"
+seed = 11
+samples = 2000
+[axes]
+"initial.x" = {{ uniform = [-1.0, 1.0] }}
+"initial.y" = {{ normal = [0.2, 0.3] }}
+"plant.mass" = {{ uniform = [0.7, 1.3], relative = true }}
+""")
+    runs = load_spec(spec).runs
+    x = [r.values["initial.x"] for r in runs]
+    y = [r.values["initial.y"] for r in runs]
+    m = [r.values["plant.mass"] for r in runs]
+    assert stats.kstest(x, stats.uniform(-1, 2).cdf).pvalue > 1e-3
+    assert stats.kstest(y, stats.norm(0.2, 0.3).cdf).pvalue > 1e-3
+    assert stats.kstest(m, stats.uniform(0.7 * 0.52, 0.6 * 0.52).cdf).pvalue > 1e-3
+    assert abs(np.corrcoef(x, y)[0, 1]) < 0.1  # independent streams
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(allow_nan=False) | st.integers(-2**63, 2**63 - 1) | st.booleans()
+       | st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=20))
+def test_values_reach_the_scenario_exactly(v):
+    key, back = parse_assignment(f"a.b={toml_value(v)}")
+    assert key == "a.b" and type(back) is type(v) and (back == v)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ uniform = [0.4, 0.6] }}\n',
+     "give samples = N"),
+    ('scenario = "{base}"\nsamples = 3\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
+     "no axis is a distribution"),
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ values = [0.5], uniform = [0, 1] }}\n',
+     "exactly one of"),
+    ('scenario = "{base}"\n[axes]\n"plant.mas" = {{ values = [0.5] }}\n',
+     "unknown key 'plant.mas'"),
+    ('scenario = "{base}"\n[axes]\n"sensor.seed" = {{ integers = [0, 9], relative = true }}\n',
+     "relative = true needs numbers"),
+    ('scenario = "{base}"\n[axes]\n"reference.trajectory.kind" = {{ values = [1.5], '
+     'relative = true }}\n', "relative = true needs a number"),
+    ('scenario = "nowhere.toml"\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
+     "cannot read"),
+    ('scenario = "{base}"\n[axes]\n', "axes"),
+    ('scenario = "{base}"\nsamplez = 3\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
+     "unknown key 'samplez'"),
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ uniform = [0.6, 0.4] }}\nsamples = 2\n',
+     "low must be <= high"),
+    ('scenario = "{base}"\n[set]\n"plant.mass" = -1.0\n[axes]\n"initial.x" = '
+     '{{ values = [0.0] }}\n', "plant.mass"),
+    ('scenario = = 3', "not valid TOML"),
+])
+def test_bad_specs_name_the_problem(tmp_path, fmu_path, text, expected):
+    spec = write_spec(tmp_path, text)
+    with pytest.raises(SpecError) as e:
+        load_spec(spec)
+    assert expected in str(e.value), e.value.lines
+    assert all(line.startswith(str(spec)) for line in e.value.lines)
+    proc = cli("sweep", spec, "--out", tmp_path / "out", cwd=tmp_path)
+    assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_the_shipped_study_is_a_valid_spec(fmu_path):
+    sweep = load_spec(ROOT / "scenarios" / "robustness.toml")
+    assert len(sweep.runs) == 500 and sweep.base_path.resolve() == BASE
+    masses = [r.values["plant.mass"] / 0.52 for r in sweep.runs]
+    ks = [r.values["plant.k"] / 2.98e-6 for r in sweep.runs]
+    assert 0.7 <= min(masses) < 0.72 and 1.28 < max(masses) <= 1.3
+    assert 0.8 <= min(ks) < 0.82 and 1.18 < max(ks) <= 1.2
+
+
+# ---- backends ------------------------------------------------------------------------
+
+def test_local_pool_writes_the_table_summary_and_plots(small):
+    sweep, folder, out = small
+    assert out.executed == 12 and out.reused == 0 and not out.interrupted
+    t = table(folder).to_pydict()
+    assert t["run"] == list(range(12))
+    assert t["key"] == [r.key for r in sweep.runs]
+    assert set(t["status"]) == {"completed"}
+    s = json.loads((folder / "summary.json").read_text())
+    assert s["done"] == s["planned"] == 12
+    assert s["passed"] == sum(t["passed"])
+    settle = [v for v in t["settle_time"] if v is not None]
+    assert s["settle_time"]["settled"] == len(settle)
+    if settle:
+        assert s["settle_time"]["distribution"]["median"] == pytest.approx(np.median(settle))
+    for name in ("success.png", "settle_time.png"):
+        assert (folder / name).read_bytes()[:8] == PNG_MAGIC
+    assert "small: 12 of 12 runs" in (folder / "summary.md").read_text()
+
+
+def test_a_row_equals_the_run_its_command_reproduces(small, tmp_path):
+    sweep, folder, out = small
+    worst = out.summary["worst"][0]
+    row = next(r for r in out.rows if r["run"] == worst["run"])
+    cmd = shlex.split(worst["command"])
+    assert cmd[:2] == ["quadcosim", "run"]
+    proc = cli(*cmd[1:], "--out", tmp_path / "one",
+               "--no-figures", "--no-progress", cwd=ROOT)
+    assert proc.returncode in (0, 1), proc.stderr
+    summary = json.loads((tmp_path / "one" / "summary.json").read_text())
+    for key in ("final_error", "settle_time", "max_tracking_error", "steps"):
+        assert summary[key] == row[key], key
+    assert summary["peak"]["theta"] == row["max_abs_theta"]
+
+
+def test_a_dask_cluster_gives_the_same_table(small, tmp_path):
+    sweep, folder, _ = small
+    with _cluster() as cluster:
+        out = run_sweep(sweep, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                        progress=False)
+    assert out.executed == 12
+    same_table(folder, tmp_path / "dask")
+
+
+def test_killing_a_dask_worker_mid_sweep(small, tmp_path):
+    sweep, folder, _ = small
+    from distributed import Client
+
+    killed = []
+    with _cluster() as cluster, Client(cluster.scheduler_address) as client:
+        pids = list(client.run(os.getpid).values())
+
+        def kill_one(rec):
+            if len(killed) == 0 and rec["run"] is not None:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+
+        out = run_sweep(sweep, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                        progress=False, on_result=kill_one)
+    assert killed
+    assert out.executed == 12
+    keys = jsonl_keys(tmp_path / "dask")
+    assert sorted(keys) == sorted(r.key for r in sweep.runs)  # every run, once
+    same_table(folder, tmp_path / "dask")
+
+
+def test_killing_a_local_worker_mid_sweep(small, tmp_path):
+    import psutil
+
+    sweep, folder, _ = small
+    killed = []
+    logs = []
+
+    def kill_one(rec):
+        if len(killed) < 1 and len(logs) == 0:
+            workers = [p for p in psutil.Process().children(recursive=True)
+                       if "spawn_main" in " ".join(p.cmdline())]
+            assert workers
+            workers[0].kill()
+            killed.append(workers[0].pid)
+
+    out = run_sweep(sweep, tmp_path / "local", workers=2, progress=False,
+                    on_result=kill_one, log=logs.append)
+    assert killed and any("died" in m for m in logs), logs
+    assert out.executed == 12
+    assert sorted(jsonl_keys(tmp_path / "local")) == sorted(r.key for r in sweep.runs)
+    same_table(folder, tmp_path / "local")
+
+
+# ---- resuming ------------------------------------------------------------------------
+
+def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
+    """SIGINT (Ctrl-C) to ``quadcosim sweep`` midway, then the same command again."""
+    sweep, folder, _ = small
+    spec = write_spec(tmp_path, SMALL.replace("samples = 6", "samples = 30"))
+    total = len(load_spec(spec).runs)
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "quadcosim.cli", "sweep", str(spec), "--out", str(out),
+            "--workers", "2", "--no-progress", "--no-figures"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path)
+    log = out / "runs.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 5:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stdout + stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    first = jsonl_keys(out)
+    assert 5 <= len(first) < total
+    assert len(table(out)) == len(first)  # the table of what was done is written
+
+    again = cli("sweep", spec, "--out", out, "--workers", "2", "--no-progress",
+                "--no-figures", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert f"{total - len(first)} runs done, {len(first)} found done" in again.stdout
+    keys = jsonl_keys(out)
+    assert keys[:len(first)] == first and len(keys) == len(set(keys)) == total
+
+    whole = run_sweep(load_spec(spec), tmp_path / "whole", workers=2, progress=False,
+                      figures=False)
+    assert whole.executed == total
+    same_table(tmp_path / "whole", out)
+
+
+def test_a_torn_last_line_is_redone(small, tmp_path):
+    sweep, folder, _ = small
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(folder, out)
+    lines = (out / "runs.jsonl").read_text().splitlines(keepends=True)
+    (out / "runs.jsonl").write_text("".join(lines[:-1]) + lines[-1][: len(lines[-1]) // 2])
+    logs = []
+    again = run_sweep(sweep, out, workers=1, progress=False, figures=False, log=logs.append)
+    assert again.executed == 1 and again.reused == 11
+    assert any("unreadable" in m for m in logs)
+    same_table(folder, out)
+
+
+def test_a_folder_takes_one_sweep_at_a_time(tmp_path):
+    store = Store(tmp_path)
+    try:
+        with pytest.raises(SpecError, match="another sweep"):
+            Store(tmp_path)
+    finally:
+        store.close()
+    Store(tmp_path).close()  # free again
+
+
+# ---- failures and verdicts -----------------------------------------------------------
+
+def test_failures_are_rows_with_their_error(tmp_path, fmu_path):
+    spec = write_spec(tmp_path, """
+scenario = "{base}"
+[set]
+"simulation.stop_time" = 5.0
+"initial.z" = 1.0
+"controller.modes.roll" = "manual"
+"controller.manual.roll" = 2.0
+[axes]
+"plant.Ixx" = {{ values = [6.228e-3, 1e-9, -1.0] }}
+""")
+    out = run_sweep(load_spec(spec), tmp_path / "out", workers=2, progress=False)
+    rows = {r["plant.Ixx"]: r for r in out.rows}
+    assert rows[6.228e-3]["status"] == "completed" and not rows[6.228e-3]["error"]
+    diverged = rows[1e-9]
+    assert diverged["status"] == "failed" and not diverged["passed"]
+    assert "unit 'plant' failed" in diverged["error"]
+    assert diverged["t_end"] < 5.0
+    invalid = rows[-1.0]
+    assert invalid["status"] == "error" and invalid["error"].startswith("invalid: ")
+    assert "plant.Ixx" in invalid["error"] and invalid["final_error"] is None
+    s = out.summary
+    assert (s["errors"], s["unit_failures"]) == (1, 1)
+    assert [w["run"] for w in s["worst"][:2]] == [2, 1]  # errors first, then failures
+
+
+def test_the_expected_success_rate_gates_the_exit_code(tmp_path, fmu_path):
+    text = """
+scenario = "{base}"
+[axes]
+"plant.mass" = {{ values = [0.52, 0.9] }}
+[expect]
+success_rate = {rate}
+"""
+    bad = cli("sweep", write_spec(tmp_path, text, rate=0.9), "--out", tmp_path / "a",
+              "--workers", "2", "--no-progress", "--no-figures", cwd=tmp_path)
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    assert "success rate 0.500 is below the expected 0.9" in bad.stderr
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert s["meets_expectation"] is False and s["worst"][0]["values"] == {"plant.mass": 0.9}
+    assert "final position error [m]" in s["worst"][0]["checks_failed"]
+    ok = cli("sweep", write_spec(tmp_path, text, rate=0.5, name="ok.toml"), "--out",
+             tmp_path / "b", "--workers", "2", "--no-progress", "--no-figures", cwd=tmp_path)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+# ---- physics -------------------------------------------------------------------------
+
+def test_the_altitude_settles_at_the_static_offset_of_24_25(tmp_path, fmu_path):
+    """No integral action in (24)-(25): at rest u = m g / (k_p / k) must come from
+    r1 = -a_z2 (z - z_d) + m g, so z - z_d = -(m_p k / k_p - m) g / a_z2 for a plant of
+    mass m_p and motor constant k_p against the model's m, k."""
+    spec = write_spec(tmp_path, """
+scenario = "{base}"
+[set]
+"simulation.stop_time" = 40.0
+[axes]
+"plant.mass" = {{ values = [0.7, 1.0, 1.3], relative = true }}
+"plant.k" = {{ values = [0.8, 1.0, 1.2], relative = true }}
+""")
+    out = run_sweep(load_spec(spec), tmp_path / "out", workers=2, progress=False,
+                    figures=False)
+    base = load(BASE)
+    m, k, g = base.controller.mass, base.controller.k, base.controller.g
+    a_z2 = base.controller.a_z2
+    assert len(out.rows) == 9
+    for r in out.rows:
+        dz = (r["plant.mass"] * k / r["plant.k"] - m) * g / a_z2
+        assert r["max_tracking_error"] < 2e-3  # horizontally at the setpoint
+        assert r["final_error"] == pytest.approx(abs(dz), abs=2e-3), r
