@@ -90,7 +90,7 @@ class _Strict(BaseModel):
 class Axis(_Strict):
     """One swept key: exactly one of the grid or distribution fields."""
 
-    values: list[bool | int | float | str] | None = Field(None, min_length=1)
+    values: list[Any] | None = Field(None, min_length=1)  # any TOML values
     linspace: tuple[Finite, Finite, Annotated[int, Field(ge=1)]] | None = None
     uniform: tuple[Finite, Finite] | None = None  # [low, high]
     normal: tuple[Finite, Annotated[float, Field(ge=0, allow_inf_nan=False)]] | None = None
@@ -108,7 +108,7 @@ class Axis(_Strict):
         if self.integers and self.integers[0] > self.integers[1]:
             raise ValueError(f"integers = {list(self.integers)}: low must be <= high")
         if self.relative and (self.integers is not None or self.values is not None and any(
-                isinstance(v, bool | str) for v in self.values)):
+                isinstance(v, bool) or not isinstance(v, int | float) for v in self.values)):
             raise ValueError("relative = true needs numbers (factors of the base value)")
         return self
 
@@ -669,7 +669,7 @@ def _cast(v, t: str):
         return int(v)
     if t == "bool":
         return bool(v)
-    return str(v)
+    return v if isinstance(v, str) else toml_value(v)
 
 
 def _csv(v) -> str:
@@ -697,8 +697,9 @@ def axis_bins(sweep: Sweep, rows: list[dict], key: str, n_bins: int = 8) -> list
         groups: dict = {}
         for r in rows:
             groups.setdefault(toml_value(r[key]), []).append(r["passed"])
-        order = {toml_value(v): i for i, v in enumerate(dict.fromkeys(
-            run.values[key] for run in sweep.runs))}
+        order: dict[str, int] = {}
+        for run in sweep.runs:
+            order.setdefault(toml_value(run.values[key]), len(order))
         return [{"value": label, "runs": len(p), "success_rate": sum(p) / len(p)}
                 for label, p in sorted(groups.items(), key=lambda kv: order.get(kv[0], 0))]
     vals = np.asarray([r[key] for r in rows], dtype=float)
