@@ -854,8 +854,8 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
             log(f"{store.path}: {store.torn} unreadable line(s) ignored (their runs are redone)")
         context = {"base_text": sweep.base_text, "base_source": str(sweep.base_path),
                    "fmu": str(fmu)}
-        counts = {"failed": sum(not rec["metrics"]["passed"] for k, rec in
-                                store.results.items() if k in {r.key for r in sweep.runs})}
+        counts = {"failed": sum(not store.results[r.key]["metrics"]["passed"]
+                                for r in sweep.runs if r.key in store.results)}
         bar = tqdm(total=len(sweep.runs), initial=reused, unit="run", desc=sweep.name,
                    disable=(not progress) if progress is not None else None, smoothing=0.1,
                    dynamic_ncols=True)

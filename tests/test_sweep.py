@@ -87,7 +87,7 @@ def _cluster():
     from distributed import LocalCluster
 
     return LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                        host="127.0.0.1", dashboard_address=None)
+                        host="127.0.0.1", dashboard_address="127.0.0.1:0")
 
 
 # ---- the plan ------------------------------------------------------------------------
