@@ -461,13 +461,12 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                log: Callable[[str], None]) -> None:
     """A process pool on this machine; a pool whose worker died is replaced and the runs
     it held are retried (MAX_ATTEMPTS times each)."""
-    import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     queue = list(reversed(runs))  # pop() from the end: run order
     attempts: dict[str, int] = {}
-    ctx = multiprocessing.get_context("spawn")
+    ctx = _mp_context()
     while queue:
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
                                    initargs=(context,))
@@ -495,7 +494,7 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                         if attempts[run.key] >= MAX_ATTEMPTS:
                             done(run, {"metrics": _error_metrics(
                                 f"its worker process died {MAX_ATTEMPTS} times while "
-                                "running it"), "wall_time": None})
+                                "running it"), "wall_time": None, "pid": None})
                         else:
                             queue.append(run)
                         continue
@@ -508,6 +507,20 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
         if broken:
             log("a worker process died; retrying its runs in a new pool")
         pool.shutdown(wait=True)
+
+
+def _mp_context():
+    """Workers forked from a server process that has imported the co-simulation once
+    (POSIX), else spawned; never forked from this process, whose threads (the progress
+    bar's) a fork would copy mid-flight."""
+    import multiprocessing
+
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["quadcosim.cosim.sweep", "quadcosim.cosim.run",
+                                    "quadcosim.cosim.verify"])
+        return ctx
+    return multiprocessing.get_context("spawn")
 
 
 def _stop_pool(pool) -> None:
@@ -548,10 +561,11 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                     result = fut.result()
                 except KilledWorker as e:
                     result = {"metrics": _error_metrics(f"its workers died while running it "
-                                                        f"({e})"), "wall_time": None}
+                                                        f"({e})"),
+                              "wall_time": None, "pid": None}
                 except Exception as e:
                     result = {"metrics": _error_metrics(f"{type(e).__name__}: {e}"),
-                              "wall_time": None}
+                              "wall_time": None, "pid": None}
                 fut.release()
                 done(run, result)
         except BaseException:

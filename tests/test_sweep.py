@@ -269,19 +269,13 @@ def test_killing_a_dask_worker_mid_sweep(small, tmp_path):
 
 
 def test_killing_a_local_worker_mid_sweep(small, tmp_path):
-    import psutil
-
     sweep, folder, _ = small
-    killed = []
-    logs = []
+    killed, logs = [], []
 
-    def kill_one(rec):
-        if len(killed) < 1 and len(logs) == 0:
-            workers = [p for p in psutil.Process().children(recursive=True)
-                       if "spawn_main" in " ".join(p.cmdline())]
-            assert workers
-            workers[0].kill()
-            killed.append(workers[0].pid)
+    def kill_one(rec):  # the process that ran the first run, busy with the next
+        if not killed:
+            os.kill(rec["pid"], signal.SIGKILL)
+            killed.append(rec["pid"])
 
     out = run_sweep(sweep, tmp_path / "local", workers=2, progress=False,
                     on_result=kill_one, log=logs.append)

@@ -1,0 +1,333 @@
+#!/usr/bin/env python
+"""Throughput of parameter sweeps (``quadcosim.cosim.sweep.run_sweep``): the local
+process pool with 1 and 2 workers, and a dask.distributed cluster against the local pool.
+
+Every sweep runs all its planned runs into a fresh temporary folder (nothing is reused),
+with no progress bar and no figures. Within each section the configurations are
+interleaved, one of each per repeat; the tables give the best and the median of the
+repeats (best: the highest rate, the lowest time).
+
+1. runs per second of --runs runs of scenarios/robustness.toml (Monte Carlo samples 0 ..
+   N-1 of its seed; each run is a 30 s flight, 420 steps) on the local pool
+   (``workers=1`` and ``workers=2``: spawned processes), and the speed-up 2-worker rate /
+   1-worker rate. Target: speed-up >= 1.8 on two cores (verdict on the ratio of the best
+   rates, start-up included). No Dask cluster is up during this section: its idle
+   workers and the scheduler's thread in this process take CPU the pool would use (on
+   two cores, whatever takes CPU slows a worker; section 2 shows by how much). Two rates
+   for each sweep:
+
+   * start-up included: the sweep's own ``summary["runs_per_second"]``, i.e. executed
+     runs / ``summary["wall_time"]``, the time from the pool's creation (spawning the
+     workers, which import numpy, pydantic, fmpy and load the FMU) to its shutdown;
+   * steady, start-up excluded: from the ``on_result`` callback (called in the parent
+     with each finished record, which carries the worker's pid), per worker (n_w - 1)
+     runs / (its last result - its first result), summed over the workers. This leaves
+     out the spawn, the imports, each worker's first (cold) run and the tail where one
+     worker has finished; it keeps everything the parent does between results (the
+     runs.jsonl line, the next submission).
+
+   Also given: the time from the call to the first result, the mean time of a run as
+   measured inside the worker (``execute``'s wall time: it grows when the workers are
+   short of CPU), and as a reference the rate of ``execute`` called serially in this
+   process (no pool, no store; after one untimed run): what one core does.
+2. the per-run overhead of the Dask path against the local pool with 2 workers: a real
+   ``distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True)`` on
+   127.0.0.1, started once after section 1 (its start is not counted) and warmed up by
+   a first small sweep (timed and shown on its own: its workers import quadcosim and
+   write the FMU to their cache). Each timed Dask sweep still connects a client and
+   broadcasts the FMU and the base scenario, as ``run_sweep`` does. The local-pool
+   baseline is measured again here, interleaved with the Dask sweeps, so beside the idle
+   cluster. Overhead in milliseconds of wall time per run: (Dask wall - local wall) / N
+   with start-up (best: from the best of each, median: from the medians), and 1 / steady
+   Dask rate - 1 / steady local rate without; with 2 workers the cost per task in a
+   worker is about twice that. The same for --short-runs runs of a spec written to a
+   temporary folder (base scenarios/robust-hover.toml with ``simulation.stop_time =
+   1.0``: 14 steps, a few milliseconds a run), where the overhead shows most.
+
+Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
+status "error", or fewer runs executed than planned). The whole default benchmark takes
+about 1.5 to 2 minutes on two cores.
+
+    python bench/bench_sweep.py [--runs 200] [--short-runs 400] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from importlib import metadata
+from pathlib import Path
+
+# Only what a pool worker imports anyway: spawned workers re-import this script's module.
+from quadcosim.cosim.sweep import Sweep, execute, load_spec, run_sweep
+
+HERE = Path(__file__).resolve().parent
+SCENARIOS = HERE.parent / "scenarios"
+SPEC = SCENARIOS / "robustness.toml"
+SHORT_BASE = SCENARIOS / "robust-hover.toml"
+SHORT_STOP = 1.0  # [s] simulated per short run
+WORKERS = 2
+WARMUP_RUNS = 4 * WORKERS  # the first sweep on the new cluster (short runs)
+TARGET = 1.8
+
+
+def write_short_spec(folder: Path, samples: int) -> Path:
+    """A sweep spec of short runs: robust-hover.toml for SHORT_STOP s, one sampled axis.
+    The spec's scenario is resolved relative to the spec file; an absolute path stays."""
+    path = folder / f"short-{samples}.toml"
+    path.write_text(f"""name = "short"
+description = "robust-hover.toml for {SHORT_STOP:g} s: the per-run overhead of a sweep"
+scenario = {json.dumps(str(SHORT_BASE.resolve()))}
+seed = 1
+samples = {samples}
+
+[set]
+"simulation.stop_time" = {SHORT_STOP!r}
+
+[axes]
+"initial.x" = {{ uniform = [-0.5, 0.5] }}
+""", encoding="utf-8")
+    return path
+
+
+# ---- measurements --------------------------------------------------------------------------
+
+def timed_sweep(sweep: Sweep, out_dir: Path, *, workers: int | None = None,
+                scheduler: str | None = None) -> dict:
+    """Run every planned run into out_dir (fresh) and time it; see the module docstring."""
+    arrivals: list[tuple[float, int | None, float | None]] = []
+
+    def on_result(rec: dict) -> None:
+        arrivals.append((time.perf_counter(), rec.get("pid"), rec.get("wall_time")))
+
+    t0 = time.perf_counter()
+    out = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, progress=False,
+                    figures=False, on_result=on_result)
+    n = len(sweep.runs)
+    what = f"sweep {sweep.name} ({scheduler or f'{workers} local worker(s)'})"
+    if out.executed != n or out.reused or len(arrivals) != n:
+        raise RuntimeError(f"{what}: {out.executed} runs executed, {out.reused} reused, "
+                           f"{len(arrivals)} results, of {n} planned")
+    errors = [r for r in out.rows if r["status"] == "error"]
+    if errors:
+        raise RuntimeError(f"{what}: {len(errors)} runs did not run, the first: "
+                           f"run {errors[0]['run']}: {errors[0]['error']}")
+    by_pid: dict[int | None, list[float]] = {}
+    for t, pid, _ in arrivals:
+        by_pid.setdefault(pid, []).append(t)
+    steady = sum((len(ts) - 1) / (ts[-1] - ts[0]) for ts in by_pid.values()
+                 if len(ts) > 1 and ts[-1] > ts[0])
+    run_times = [w for _, _, w in arrivals if w is not None]
+    return {"wall": out.summary["wall_time"], "rate": out.summary["runs_per_second"],
+            "steady": steady or None, "first": arrivals[0][0] - t0,
+            "run": statistics.fmean(run_times) if run_times else None,
+            "pids": len(by_pid)}
+
+
+def serial_rate(sweep: Sweep, fmu: str) -> float:
+    """Runs per second of execute() called in this process, one run after the other."""
+    context = {"base_text": sweep.base_text, "base_source": str(sweep.base_path), "fmu": fmu}
+    execute(sweep.runs[0].overrides, context)  # imports and the first dlopen: not counted
+    t0 = time.perf_counter()
+    for run in sweep.runs:
+        result = execute(run.overrides, context)
+        if result["metrics"]["status"] == "error":
+            raise RuntimeError(f"run {run.index}: {result['metrics']['error']}")
+    return len(sweep.runs) / (time.perf_counter() - t0)
+
+
+# ---- report --------------------------------------------------------------------------------
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def _col(results: list[dict], key: str) -> list[float]:
+    return [r[key] for r in results if r[key] is not None]
+
+
+def _bm(xs: list[float], *, high: bool) -> tuple[float, float]:
+    """(best, median); best is the highest for a rate, else the lowest."""
+    if not xs:
+        return float("nan"), float("nan")
+    return (max(xs) if high else min(xs)), statistics.median(xs)
+
+
+def _row(what: str, best: float, median: float, fmt: str = ".1f") -> None:
+    print(f"{what:<64} {best:>9{fmt}} {median:>9{fmt}}")
+
+
+def _head(title: str, unit: str = "") -> int:
+    head = f"{title:<64} {'best' + unit:>9} {'median' + unit:>9}"
+    print(head)
+    print("-" * len(head))
+    return len(head)
+
+
+def _sweep_rows(label: str, results: list[dict]) -> None:
+    _row(f"{label}: runs/s, start-up included", *_bm(_col(results, "rate"), high=True))
+    _row(f"{label}: runs/s, steady (start-up excluded)",
+         *_bm(_col(results, "steady"), high=True))
+    _row(f"{label}: s from the call to the first result",
+         *_bm(_col(results, "first"), high=False), fmt=".3f")
+    _row(f"{label}: ms per run inside the worker (mean)",
+         *_bm([x * 1e3 for x in _col(results, "run")], high=False), fmt=".2f")
+
+
+def _ratio(num: list[dict], den: list[dict], key: str) -> tuple[float, float]:
+    """Ratio of the best rates and of the median rates."""
+    (bn, mn), (bd, md) = _bm(_col(num, key), high=True), _bm(_col(den, key), high=True)
+    return bn / bd, mn / md
+
+
+def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> None:
+    """ms of wall time per run, Dask minus the local pool."""
+    walls_d, walls_l = _col(dask, "wall"), _col(local, "wall")
+    best = (min(walls_d) - min(walls_l)) / n
+    med = (statistics.median(walls_d) - statistics.median(walls_l)) / n
+    _row("overhead, ms per run, start-up included: (Dask - local wall) / N",
+         best * 1e3, med * 1e3, fmt=".2f")
+    (bd, md), (bl, ml) = (_bm(_col(dask, "steady"), high=True),
+                          _bm(_col(local, "steady"), high=True))
+    _row("overhead, ms per run, steady: 1 / Dask rate - 1 / local rate",
+         (1 / bd - 1 / bl) * 1e3, (1 / md - 1 / ml) * 1e3, fmt=".2f")
+
+
+def _pid_note(label: str, results: list[dict], expected: int) -> None:
+    short = [r["pids"] for r in results if r["pids"] < expected]
+    if short:
+        print(f"note: {label}: {len(short)} sweep(s) had results from fewer than "
+              f"{expected} workers")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=200,
+                    help="runs of scenarios/robustness.toml per sweep (default 200)")
+    ap.add_argument("--short-runs", type=int, default=400,
+                    help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="repeats of every sweep, interleaved (default 3)")
+    args = ap.parse_args(argv)
+    if args.runs < 2 or args.short_runs < 2 or args.repeat < 1:
+        ap.error("--runs and --short-runs must be at least 2, --repeat at least 1")
+
+    from distributed import LocalCluster
+
+    from quadcosim.fmu.build import build_fmu
+
+    t_start = time.perf_counter()
+    load_before = os.getloadavg()
+    fmu = str(build_fmu())
+    long_sweep = load_spec(SPEC, samples=args.runs, fmu=fmu)
+    r: dict[str, list] = {k: [] for k in ("serial", "local1", "local2", "local2c", "dask",
+                                          "short_local", "short_dask")}
+    with tempfile.TemporaryDirectory(prefix="bench_sweep-") as tmp:
+        tmp = Path(tmp)
+        short_sweep = load_spec(write_short_spec(tmp, args.short_runs), fmu=fmu)
+        warm_sweep = load_spec(write_short_spec(tmp, WARMUP_RUNS), fmu=fmu)
+        # 1: no cluster up (its idle workers and scheduler would take CPU from the pool)
+        for i in range(args.repeat):  # interleaved, so that drifts are shared
+            r["serial"].append(serial_rate(long_sweep, fmu))
+            r["local1"].append(timed_sweep(long_sweep, tmp / f"local1-{i}", workers=1))
+            r["local2"].append(timed_sweep(long_sweep, tmp / f"local2-{i}", workers=WORKERS))
+        # 2
+        t0 = time.perf_counter()
+        with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address=None) as cluster:
+            cluster_start = time.perf_counter() - t0
+            address = cluster.scheduler_address
+            warm = timed_sweep(warm_sweep, tmp / "dask-warmup", scheduler=address)
+            for i in range(args.repeat):
+                r["local2c"].append(timed_sweep(long_sweep, tmp / f"local2c-{i}",
+                                                workers=WORKERS))
+                r["dask"].append(timed_sweep(long_sweep, tmp / f"dask-{i}",
+                                             scheduler=address))
+                r["short_local"].append(timed_sweep(short_sweep, tmp / f"short-local-{i}",
+                                                    workers=WORKERS))
+                r["short_dask"].append(timed_sweep(short_sweep, tmp / f"short-dask-{i}",
+                                                   scheduler=address))
+    total = time.perf_counter() - t_start
+
+    print(f"Sweeps through quadcosim.cosim.sweep.run_sweep: {SPEC.name}, {args.runs} runs "
+          f"(30 s flights); short spec on {SHORT_BASE.name}, {args.short_runs} runs "
+          f"({SHORT_STOP:g} s flights)")
+    print(f"{args.repeat} repeats, interleaved; fresh output folder per sweep; no progress "
+          f"bar, no figures; FMU {fmu}")
+    print(f"Python {platform.python_version()}, numpy {_version('numpy')}, fmpy "
+          f"{_version('fmpy')}, distributed {_version('distributed')}, {platform.machine()}, "
+          f"{os.cpu_count()} CPUs, {platform.platform()}")
+    load_after = os.getloadavg()
+    print(f"load average (1 min) before: {load_before[0]:.2f}, after: {load_after[0]:.2f}; "
+          f"whole benchmark {total:.0f} s")
+
+    # 1
+    print()
+    width = _head(f"1. local process pool, {args.runs} runs of {SPEC.name}, no cluster up")
+    _row("reference: execute() serially in this process, runs/s",
+         *_bm(r["serial"], high=True))
+    _sweep_rows("1 worker ", r["local1"])
+    _sweep_rows(f"{WORKERS} workers", r["local2"])
+    print("-" * width)
+    inc = _ratio(r["local2"], r["local1"], "rate")
+    ste = _ratio(r["local2"], r["local1"], "steady")
+    print(f"{'speed-up ' + str(WORKERS) + ' / 1 workers, start-up included':<64} "
+          f"{inc[0]:>9.2f} {inc[1]:>9.2f}")
+    print(f"{'speed-up ' + str(WORKERS) + ' / 1 workers, steady':<64} "
+          f"{ste[0]:>9.2f} {ste[1]:>9.2f}")
+    sb, sm = _bm(r["serial"], high=True)
+    for label, key in (("1 worker ", "local1"), (f"{WORKERS} workers", "local2")):
+        k = 1 if key == "local1" else WORKERS
+        b, m = _bm(_col(r[key], "steady"), high=True)
+        _row(f"{label}: steady rate / ({k} x serial in-process rate)", b / (k * sb),
+             m / (k * sm), fmt=".2f")
+    print("(best speed-up = best 2-worker rate / best 1-worker rate, median likewise)")
+    for key in ("local1", "local2"):
+        _pid_note(key, r[key], 1 if key == "local1" else WORKERS)
+    verdict = "PASS" if inc[0] >= TARGET else "FAIL"
+    print(f"target: speed-up >= {TARGET} with {WORKERS} workers on {os.cpu_count()} CPUs "
+          f"(of the bests, start-up included): {verdict} (steady: {ste[0]:.2f})")
+
+    # 2
+    print()
+    print(f"2. Dask LocalCluster ({WORKERS} worker processes x 1 thread, 127.0.0.1) "
+          f"against the local pool of {WORKERS} workers")
+    print(f"cluster start (not counted): {cluster_start:.2f} s; first sweep on the new "
+          f"cluster ({WARMUP_RUNS} short runs, not counted): {warm['wall']:.2f} s")
+    for title, n, dask, local in (
+            (f"long runs: {args.runs} x {SPEC.name}", args.runs, r["dask"], r["local2c"]),
+            (f"short runs: {args.short_runs} x {SHORT_STOP:g} s of {SHORT_BASE.name}",
+             args.short_runs, r["short_dask"], r["short_local"])):
+        print()
+        width = _head(title)
+        _sweep_rows("local pool", local)
+        _sweep_rows("Dask      ", dask)
+        print("-" * width)
+        _overhead_rows(dask, local, n)
+        ratio = _ratio(dask, local, "rate")
+        _row("rate Dask / local pool, start-up included", *ratio, fmt=".2f")
+        _pid_note("local pool", local, WORKERS)
+        _pid_note("Dask", dask, WORKERS)
+    print(f"(overhead in wall time of the {WORKERS}-worker sweep; per task in a worker it is "
+          f"about {WORKERS} x that)")
+    print()
+    (b1, m1), (b2, m2) = (_bm(_col(r["local2"], "rate"), high=True),
+                          _bm(_col(r["local2c"], "rate"), high=True))
+    print(f"local pool, {WORKERS} workers, long runs, runs/s with start-up: {b1:.1f} best, "
+          f"{m1:.1f} median with no cluster up (section 1);\n{b2:.1f} best, {m2:.1f} median "
+          f"beside the idle cluster (section 2, the baseline above): ratio {b2 / b1:.2f}")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
