@@ -9,7 +9,9 @@ repeats (best: the highest rate, the lowest time).
 
 1. runs per second of --runs runs of scenarios/robustness.toml (Monte Carlo samples 0 ..
    N-1 of its seed; each run is a 30 s flight, 420 steps) on the local pool
-   (``workers=1`` and ``workers=2``: spawned processes), and the speed-up 2-worker rate /
+   (``workers=1`` and ``workers=2``: processes forked from multiprocessing's forkserver,
+   which imported the co-simulation once; the first pool of this process starts the
+   forkserver, about 0.4 s, inside its sweep), and the speed-up 2-worker rate /
    1-worker rate. Target: speed-up >= 1.8 on two cores (verdict on the ratio of the best
    rates, start-up included). No Dask cluster is up during this section: its idle
    workers and the scheduler's thread in this process take CPU the pool would use (on
@@ -17,12 +19,12 @@ repeats (best: the highest rate, the lowest time).
    for each sweep:
 
    * start-up included: the sweep's own ``summary["runs_per_second"]``, i.e. executed
-     runs / ``summary["wall_time"]``, the time from the pool's creation (spawning the
-     workers, which import numpy, pydantic, fmpy and load the FMU) to its shutdown;
+     runs / ``summary["wall_time"]``, the time from the pool's creation (forking the
+     workers, which then load the FMU) to its shutdown;
    * steady, start-up excluded: from the ``on_result`` callback (called in the parent
      with each finished record, which carries the worker's pid), per worker (n_w - 1)
      runs / (its last result - its first result), summed over the workers. This leaves
-     out the spawn, the imports, each worker's first (cold) run and the tail where one
+     out the start of the workers, each worker's first (cold) run and the tail where one
      worker has finished; it keeps everything the parent does between results (the
      runs.jsonl line, the next submission).
 
@@ -64,7 +66,8 @@ import time
 from importlib import metadata
 from pathlib import Path
 
-# Only what a pool worker imports anyway: spawned workers re-import this script's module.
+# Only what a pool worker imports anyway (where workers are spawned, not forked from the
+# forkserver, they re-import this script's module).
 from quadcosim.cosim.sweep import Sweep, execute, load_spec, run_sweep
 
 HERE = Path(__file__).resolve().parent
