@@ -20,11 +20,12 @@ import pytest
 
 from quadcosim.cosim.run import run_scenario
 from quadcosim.cosim.scenario import ScenarioError, load, parse_assignment
+from quadcosim.cosim.sweep import is_sweep_spec
 from quadcosim.cosim.verify import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-SCENARIO_FILES = sorted(p for p in SCENARIOS.glob("*.toml") if p.stem != "robustness")
+SCENARIO_FILES = sorted(p for p in SCENARIOS.glob("*.toml") if not is_sweep_spec(p))
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SUMMARY_LINE = re.compile(r"^(\d+) passed, (\d+) failed$", re.M)
 

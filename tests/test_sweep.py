@@ -421,3 +421,28 @@ scenario = "{base}"
         dz = (r["plant.mass"] * k / r["plant.k"] - m) * g / a_z2
         assert r["max_tracking_error"] < 2e-3  # horizontally at the setpoint
         assert r["final_error"] == pytest.approx(abs(dz), abs=2e-3), r
+
+
+def test_the_response_to_small_noise_scales_with_the_noise(tmp_path, fmu_path):
+    """Hovering at the setpoint, the loop is linear for small deviations (no saturation
+    is reached), and the same seed gives the same noise sequence scaled by its standard
+    deviation: doubling the attitude noise doubles every deviation it causes."""
+    spec = write_spec(tmp_path, """
+scenario = "{base}"
+[set]
+"initial.x" = 0.0
+"initial.y" = 0.0
+"initial.z" = 1.0
+"initial.psi" = 0.0
+"sensor.seed" = 3
+[axes]
+"sensor.noise_angle" = {{ values = [1e-4, 2e-4, 4e-4] }}
+""")
+    rows = run_sweep(load_spec(spec), tmp_path / "out", workers=2, progress=False,
+                     figures=False).rows
+    assert [r["sensor.noise_angle"] for r in rows] == [1e-4, 2e-4, 4e-4]
+    for key in ("max_tracking_error", "max_abs_theta", "max_abs_phi", "max_abs_tau_theta",
+                "max_abs_tau_phi"):
+        a, b, c = (r[key] for r in rows)
+        assert a > 0 and b / a == pytest.approx(2, rel=2e-3) and c / a == \
+            pytest.approx(4, rel=4e-3), (key, a, b, c)
