@@ -51,6 +51,8 @@ _RANDOM = ("uniform", "normal", "integers")
 
 #: A worker process that dies while running a run: this many attempts, then an error row.
 MAX_ATTEMPTS = 3
+#: How long to try to reach a Dask scheduler [s].
+CONNECT_TIMEOUT = 10
 
 #: The table's metric columns (after ``run``, ``key`` and the axes) and their types.
 METRICS: dict[str, str] = {
@@ -459,8 +461,10 @@ Done = Callable[[Run, dict], None]
 
 def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                log: Callable[[str], None]) -> None:
-    """A process pool on this machine; a pool whose worker died is replaced and the runs
-    it held are retried (MAX_ATTEMPTS times each)."""
+    """A process pool on this machine. A pool whose worker died is replaced and the runs
+    it held are retried after the others, each on its own (nothing else in flight), so
+    that a run which kills its worker is the only one blamed: MAX_ATTEMPTS deaths and it
+    is an error row."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
@@ -475,6 +479,8 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
         try:
             while queue or inflight:
                 while queue and len(inflight) < 2 * workers and not broken:
+                    if attempts.get(queue[-1].key) and inflight:
+                        break  # a suspect runs alone
                     run = queue.pop()
                     try:
                         inflight[pool.submit(_pool_execute, run.overrides)] = run
@@ -496,7 +502,7 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                                 f"its worker process died {MAX_ATTEMPTS} times while "
                                 "running it"), "wall_time": None, "pid": None})
                         else:
-                            queue.append(run)
+                            queue.insert(0, run)  # after the others
                         continue
                     done(run, result)
                 if broken and not inflight:
@@ -542,9 +548,10 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
         raise SpecError(["--scheduler needs dask.distributed: pip install "
                          "'quadcosim[dask]'"]) from None
     try:
-        client = Client(address, timeout="20s")
+        client = Client(address, timeout=f"{CONNECT_TIMEOUT}s")
     except OSError as e:
-        raise SpecError([f"--scheduler {address}: cannot connect: {e}"]) from None
+        raise SpecError([f"--scheduler {address}: cannot connect within "
+                         f"{CONNECT_TIMEOUT} s: {e}"]) from None
     with client:
         shared = dict(context)
         shared["fmu"] = Path(context["fmu"]).read_bytes()

@@ -446,3 +446,29 @@ scenario = "{base}"
         a, b, c = (r[key] for r in rows)
         assert a > 0 and b / a == pytest.approx(2, rel=2e-3) and c / a == \
             pytest.approx(4, rel=4e-3), (key, a, b, c)
+
+
+def test_the_progress_bar_counts_runs_and_failures(tmp_path, fmu_path, capsys):
+    spec = write_spec(tmp_path, """
+scenario = "{base}"
+[set]
+"simulation.stop_time" = 2.0
+[axes]
+"plant.mass" = {{ values = [0.52, 0.6, -1.0] }}
+""")
+    run_sweep(load_spec(spec), tmp_path / "out", workers=1, progress=True, figures=False)
+    err = capsys.readouterr().err
+    # 2 s flights cannot settle by 20 s, and a mass of -1 kg is no plant: all three fail
+    assert "3/3" in err and "run/s" in err and "failed=3" in err, err
+
+
+def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path):
+    import socket
+
+    with socket.socket() as s:  # a loopback port that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = cli("sweep", write_spec(tmp_path), "--scheduler", f"tcp://127.0.0.1:{port}",
+               "--out", tmp_path / "out", cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2 and "cannot connect" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
