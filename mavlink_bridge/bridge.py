@@ -135,6 +135,31 @@ class Link:
             self.conn.setup_signing(signing_key, sign_outgoing=True,
                                     allow_unsigned_callback=self._allow_unsigned)
 
+    @property
+    def datagrams(self) -> bool:
+        return isinstance(self.conn, mavutil.mavudp)
+
+    def receive(self) -> list | None:
+        """The messages waiting on the link, None when nothing is. On UDP one datagram at a
+        time, parsed on its own: a datagram is a whole frame or lost, and what a truncated
+        one leaves unparsed must not swallow the next (from the same peer or another)."""
+        if not self.datagrams:
+            msg = self.conn.recv_match(blocking=False)
+            return None if msg is None else [msg]
+        data = self.conn.recv()  # also keeps pymavlink's list of udpin peers
+        if not data:
+            return None
+        mav = self.conn.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        finally:
+            mav.buf, mav.buf_index = bytearray(), 0
+            mav.expected_length = mavlink.HEADER_LEN_V1 + 2  # as a new parser starts
+            mav.have_prefix_error = False
+        for msg in msgs:
+            self.conn.post_message(msg)
+        return msgs
+
     def _allow_unsigned(self, mav, msg_id):
         self.counters["unsigned_rejected"] += 1
         return False
@@ -288,14 +313,15 @@ class MavlinkBridge(Observer):
                     if i % RECEIVE_BATCH == 0:
                         self._quiet()
                     try:
-                        msg = link.conn.recv_match(blocking=False)
+                        msgs = link.receive()
                     except Exception:
                         self.counters["parse_errors"] += 1
                         continue
-                    if msg is None:
+                    if msgs is None:
                         break
                     idle = False
-                    self._accept(link, msg)
+                    for msg in msgs:
+                        self._accept(link, msg)
             if idle:
                 self._stop.wait(0.002)
 

@@ -324,9 +324,6 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
     assert counters.get("parse_errors", 0) == 0, counters
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bridge: a UDP link's parser treats datagrams as one byte stream shared by all "
-    "peers, so a truncated datagram from one peer swallows the next valid datagrams"))
 def test_truncated_datagram_from_one_peer_does_not_swallow_the_next(tmp_path):
     with served(tmp_path, max_seconds=15) as v:
         gcs = GCS(v.port)
