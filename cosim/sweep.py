@@ -41,9 +41,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
-from .scenario import _FMU_START, ScenarioError, _format_errors, loads
+from .scenario import _FMU_START, ScenarioError, _format_errors, _Strict, loads
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 _GRID = ("values", "linspace")
@@ -77,16 +77,9 @@ METRICS: dict[str, str] = {
 }
 
 
-class SpecError(ValueError):
-    """A sweep spec is invalid; ``lines`` holds one message per problem."""
-
-    def __init__(self, lines: list[str]):
-        self.lines = lines
-        super().__init__("\n".join(lines))
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class SpecError(ScenarioError):
+    """A sweep spec (or the sweep's folder or cluster) is unusable; ``lines`` holds one
+    message per problem."""
 
 
 class Axis(_Strict):
