@@ -25,6 +25,7 @@ draws of the others.
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import math
@@ -53,6 +54,8 @@ _RANDOM = ("uniform", "normal", "integers")
 MAX_ATTEMPTS = 3
 #: How long to try to reach a Dask scheduler [s].
 CONNECT_TIMEOUT = 10
+#: The most runs one spec may plan (its plan is held in memory: ~1 kB a run).
+MAX_RUNS = 1_000_000
 
 #: The table's metric columns (after ``run``, ``key`` and the axes) and their types.
 METRICS: dict[str, str] = {
@@ -98,6 +101,9 @@ class Axis(_Strict):
         if len(given) != 1:
             raise ValueError("give exactly one of values, linspace, uniform, normal, "
                              f"integers (got {', '.join(given) or 'none'})")
+        if self.values is not None and any(isinstance(v, float) and not math.isfinite(v)
+                                           for v in self.values):
+            raise ValueError("values must be finite numbers")
         if self.uniform and self.uniform[0] > self.uniform[1]:
             raise ValueError(f"uniform = {list(self.uniform)}: low must be <= high")
         if self.integers and self.integers[0] > self.integers[1]:
@@ -110,6 +116,9 @@ class Axis(_Strict):
     @property
     def random(self) -> bool:
         return any(getattr(self, k) is not None for k in _RANDOM)
+
+    def size(self) -> int:
+        return len(self.values) if self.values is not None else self.linspace[2]
 
     def grid(self) -> list:
         if self.values is not None:
@@ -145,7 +154,7 @@ class Spec(_Strict):
     name: str = ""
     description: str = ""
     scenario: str  # the base scenario, relative to the spec file
-    seed: int = 0
+    seed: Annotated[int, Field(ge=0)] = 0
     samples: Annotated[int, Field(ge=1)] | None = None
     set: dict[str, Any] = {}
     axes: dict[str, Axis] = Field(min_length=1)
@@ -162,21 +171,29 @@ class Spec(_Strict):
         return self
 
 
-def _flatten(d: dict, prefix: str = "", stop: Callable[[dict], bool] | None = None) -> dict:
-    """{'plant': {'mass': x}} -> {'plant.mass': x}; a dict for which ``stop`` holds is a
-    leaf."""
-    out = {}
+def _flatten(d: dict, source: str, table: str, depth: int | None = None,
+             leaf: Callable[[dict], bool] | None = None, prefix: str = "") -> dict:
+    """{'plant': {'mass': x}} -> {'plant.mass': x}, to ``depth`` levels of tables (all if
+    None; a table for which ``leaf`` holds is a value); a key given twice (quoted and as a
+    table) is an error."""
+    out: dict = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict) and not (stop and stop(v)):
-            out.update(_flatten(v, key + ".", stop))
+        if isinstance(v, dict) and (depth is None or depth > 0) and not (leaf and leaf(v)):
+            items = _flatten(v, source, table, None if depth is None else depth - 1, leaf,
+                             key + ".").items()
         else:
-            out[key] = v
+            items = [(key, v)]
+        for kk, vv in items:
+            if kk in out:
+                raise SpecError([f"{source}: [{table}] gives '{kk}' twice"])
+            out[kk] = vv
     return out
 
 
 def _is_axis(d: dict) -> bool:
-    return bool(set(d) & set(_GRID + _RANDOM))
+    """A table of an axis: any of its values is not itself a table."""
+    return any(not isinstance(v, dict) for v in d.values())
 
 
 def is_sweep_spec(path: str | Path) -> bool:
@@ -229,6 +246,7 @@ class Sweep:
     runs: list[Run]
     fmu_sha: str
     axis_kinds: dict[str, str] = field(default_factory=dict)  # key -> grid | random
+    code: str = ""  # code_digest() of the planning machine
 
     @property
     def name(self) -> str:
@@ -236,8 +254,9 @@ class Sweep:
 
     def command(self, run: Run) -> str:
         """The command that reproduces one run on its own."""
-        base = os.path.relpath(self.base_path) if self.base_path.is_absolute() else \
-            str(self.base_path)
+        base = os.path.relpath(self.base_path.resolve())  # from here if below here
+        if base.startswith(".."):
+            base = str(self.base_path.resolve())
         return "quadcosim run " + " ".join(
             [shlex.quote(base)] + [f"--set {shlex.quote(o)}" for o in run.overrides])
 
@@ -258,6 +277,20 @@ def _base_value(scenario, key: str) -> float | None:
     return v if isinstance(v, int | float) and not isinstance(v, bool) else None
 
 
+@functools.cache
+def code_digest() -> str:
+    """A hash of the package's version and of the Python code that computes a run (this
+    folder but its figures and analysis), part of every run's key: results of other code
+    are not reused, and workers that run other code are refused."""
+    from quadcosim import __version__
+
+    h = hashlib.sha256(__version__.encode())
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        if f.name not in ("plots.py", "analysis.py"):
+            h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
 def fmu_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -276,9 +309,11 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
     except tomllib.TOMLDecodeError as e:
         raise SpecError([f"{source}: not valid TOML: {e}"]) from None
     if isinstance(data.get("axes"), dict):
-        data["axes"] = _flatten(data["axes"], stop=_is_axis)
+        data["axes"] = _flatten(data["axes"], source, "axes", leaf=_is_axis)
     if isinstance(data.get("set"), dict):
-        data["set"] = _flatten(data["set"])
+        # one level: [set.plant] mass = 0.6 is "plant.mass"; a table value deeper down
+        # replaces the base's table, as `quadcosim run --set` does
+        data["set"] = _flatten(data["set"], source, "set", depth=1)
     if seed is not None:
         data["seed"] = seed
     if samples is not None:
@@ -294,6 +329,9 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
     except OSError as e:
         raise SpecError([f"{source}: key 'scenario': cannot read {base_path}: "
                          f"{e.strerror or e}"]) from None
+    except UnicodeDecodeError as e:
+        raise SpecError([f"{source}: key 'scenario': {base_path} is not UTF-8 text "
+                         f"({e.reason} at byte {e.start})"]) from None
     fixed = [f"{k}={toml_value(v)}" for k, v in spec.set.items()]
     try:
         base = loads(base_text, str(base_path), fixed, name=base_path.stem)
@@ -308,11 +346,11 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
     for key, axis in spec.axes.items():
         if axis.relative:
             b = _base_value(base, key)
-            if b is None:
-                raise SpecError([f"{source}: axis '{key}': relative = true needs a number "
-                                 "in the base scenario to scale"])
+            if b is None or b == 0:
+                raise SpecError([f"{source}: axis '{key}': relative = true needs a nonzero "
+                                 f"number in the base scenario to scale (it has {b!r})"])
             scale[key] = b
-    nominal = [f"{k}={toml_value(a.nominal() * scale.get(k, 1))}"
+    nominal = [f"{k}={toml_value(a.nominal() * scale[k] if k in scale else a.nominal())}"
                for k, a in spec.axes.items()]
     try:
         loads(base_text, str(base_path), fixed + nominal, name=base_path.stem)
@@ -327,6 +365,13 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
     fmu_sha = fmu_digest(fmu)
     grid_keys = [k for k, a in spec.axes.items() if not a.random]
     random_keys = [k for k, a in spec.axes.items() if a.random]
+    if seed is not None and not random_keys:
+        raise SpecError([f"{source}: --seed: no axis is sampled, the seed changes nothing"])
+    n_runs = math.prod(spec.axes[k].size() for k in grid_keys) * (spec.samples or 1)
+    if n_runs > MAX_RUNS:
+        raise SpecError([f"{source}: {n_runs:,} runs planned, more than {MAX_RUNS:,} in one "
+                         "sweep: split the study into several specs"])
+    code = code_digest()
     grid_points = [dict(zip(grid_keys, combo, strict=True))
                    for combo in _product([spec.axes[k].grid() for k in grid_keys])]
     n_samples = spec.samples or 1
@@ -342,10 +387,10 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
                     v = float(v) * scale[k]
                 values[k] = v
             overrides = tuple(fixed + [f"{k}={toml_value(v)}" for k, v in values.items()])
-            digest = hashlib.sha256(json.dumps([base_text, overrides, fmu_sha]).encode())
+            digest = hashlib.sha256(json.dumps([base_text, overrides, fmu_sha, code]).encode())
             runs.append(Run(g * n_samples + s, values, overrides, digest.hexdigest()[:20]))
     kinds = {k: ("random" if a.random else "grid") for k, a in spec.axes.items()}
-    return Sweep(spec, path, base_path, base_text, runs, fmu_sha, kinds)
+    return Sweep(spec, path, base_path, base_text, runs, fmu_sha, kinds, code)
 
 
 def _product(lists: list[list]) -> Iterable[tuple]:
@@ -414,14 +459,19 @@ def _error_metrics(message: str) -> dict:
 
 
 def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
-    """Run one co-simulation of the base scenario with overrides; never raises.
+    """Run one co-simulation of the base scenario with overrides.
 
-    ``context`` holds ``base_text``, ``base_source`` and ``fmu`` (a path, or the FMU's
-    bytes on a cluster whose workers may not share this machine's files).
+    ``context`` holds ``base_text``, ``base_source``, ``fmu`` (a path, or the FMU's bytes
+    on a cluster whose workers may not share this machine's files) and ``code`` (the
+    :func:`code_digest` the sweep was planned with). What goes wrong in the run is its
+    result (an error row); only a worker that runs other code raises.
     """
     from .run import run_scenario
     from .verify import evaluate
 
+    if context.get("code") not in (None, code_digest()):
+        raise WorkerMismatch("this worker runs other quadcosim code than the machine that "
+                             "planned the sweep: install the same version on every worker")
     t0 = time.perf_counter()
     try:
         scenario = loads(context["base_text"], context["base_source"], list(overrides),
@@ -436,6 +486,10 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
         except Exception as e:  # an FMU that cannot load, a unit that raises
             metrics = _error_metrics(f"{type(e).__name__}: {e}")
     return {"metrics": metrics, "wall_time": time.perf_counter() - t0, "pid": os.getpid()}
+
+
+class WorkerMismatch(RuntimeError):
+    """A worker's quadcosim is not the sweep's."""
 
 
 def _pool_init(context: dict) -> None:
@@ -487,13 +541,16 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                     run = inflight.pop(fut)
                     try:
                         result = fut.result()
+                    except WorkerMismatch as e:
+                        raise SpecError([str(e)]) from None
                     except BrokenProcessPool:
                         broken = True
                         attempts[run.key] = attempts.get(run.key, 0) + 1
                         if attempts[run.key] >= MAX_ATTEMPTS:
                             done(run, {"metrics": _error_metrics(
                                 f"its worker process died {MAX_ATTEMPTS} times while "
-                                "running it"), "wall_time": None, "pid": None})
+                                "running it"), "wall_time": None, "pid": None,
+                                "retry": True})
                         else:
                             queue.insert(0, run)  # after the others
                         continue
@@ -513,13 +570,24 @@ def _mp_context():
     (POSIX), else spawned; never forked from this process, whose threads (the progress
     bar's) a fork would copy mid-flight."""
     import multiprocessing
+    import threading
 
-    if "forkserver" in multiprocessing.get_all_start_methods():
-        ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["quadcosim.cosim.sweep", "quadcosim.cosim.run",
-                                    "quadcosim.cosim.verify"])
-        return ctx
-    return multiprocessing.get_context("spawn")
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["quadcosim.cosim.sweep", "quadcosim.cosim.run",
+                                "quadcosim.cosim.verify"])
+    if threading.current_thread() is threading.main_thread():
+        # the server and the workers it forks start with Ctrl-C ignored (an ignored signal
+        # stays ignored across exec): the terminal's SIGINT is the sweep's to handle
+        from multiprocessing import forkserver
+
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            forkserver.ensure_running()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+    return ctx
 
 
 def _stop_pool(pool) -> None:
@@ -542,7 +610,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                          "'quadcosim[dask]'"]) from None
     try:
         client = Client(address, timeout=f"{CONNECT_TIMEOUT}s")
-    except OSError as e:
+    except (OSError, ValueError, TypeError) as e:
         raise SpecError([f"--scheduler {address}: cannot connect within "
                          f"{CONNECT_TIMEOUT} s: {e}"]) from None
     with client:
@@ -559,17 +627,18 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                 _, run = by_key.pop(fut.key)
                 try:
                     result = fut.result()
-                except KilledWorker as e:
+                except KilledWorker as e:  # the scheduler gave up on it: rerun retries
                     result = {"metrics": _error_metrics(f"its workers died while running it "
                                                         f"({e})"),
-                              "wall_time": None, "pid": None}
-                except Exception as e:
-                    result = {"metrics": _error_metrics(f"{type(e).__name__}: {e}"),
-                              "wall_time": None, "pid": None}
+                              "wall_time": None, "pid": None, "retry": True}
+                except Exception as e:  # the cluster, not the run: stop, keep what is done
+                    raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
+                        from None
                 fut.release()
                 done(run, result)
         except BaseException:
-            client.cancel([f for f, _ in by_key.values()], force=True)
+            with contextlib.suppress(Exception):
+                client.cancel([f for f, _ in by_key.values()], force=True)
             raise
 
 
@@ -577,13 +646,20 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
 
 class Store:
     """``runs.jsonl`` in the output folder: one line per finished run, appended and flushed
-    as it arrives, read back to resume; a lock keeps two sweeps out of one folder."""
+    as it arrives, read back to resume; a lock keeps two sweeps out of one folder.
+
+    A record marked ``retry`` (a run whose workers kept dying) is shown in the table but
+    run again by the next sweep into the folder."""
 
     def __init__(self, out: Path):
         self.out = out
-        out.mkdir(parents=True, exist_ok=True)
         self.path = out / "runs.jsonl"
-        self._lock = open(out / ".lock", "w")  # noqa: SIM115 (held for the sweep)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            self._lock = open(out / ".lock", "w")  # noqa: SIM115 (held for the sweep)
+        except OSError as e:
+            raise SpecError([f"{out}: cannot write the sweep here: {e.strerror or e}"]) \
+                from None
         try:
             import fcntl
 
@@ -595,15 +671,32 @@ class Store:
             raise SpecError([f"{out}: another sweep is writing into this folder"]) from None
         self.results: dict[str, dict] = {}
         self.torn = 0
-        if self.path.exists():
-            with open(self.path, encoding="utf-8") as f:
-                for line in f:
-                    try:
-                        rec = json.loads(line)
-                        self.results[rec["key"]] = rec
-                    except (json.JSONDecodeError, KeyError, TypeError):
-                        self.torn += 1  # a line cut short by a hard stop
-        self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
+        try:
+            if self.path.exists():
+                self._read()
+            self._file = open(self.path, "a", encoding="utf-8")  # noqa: SIM115
+        except OSError as e:
+            self._lock.close()
+            raise SpecError([f"{self.path}: {e.strerror or e}"]) from None
+
+    def _read(self) -> None:
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):  # cut short by a hard stop: drop the tail
+            keep = data.rfind(b"\n") + 1
+            with open(self.path, "r+b") as f:
+                f.truncate(keep)
+            data = data[:keep]
+            self.torn += 1
+        for line in data.decode("utf-8", errors="replace").splitlines():
+            try:
+                rec = json.loads(line)
+                self.results[rec["key"]] = rec
+            except (json.JSONDecodeError, KeyError, TypeError):
+                self.torn += 1
+
+    @property
+    def finished(self) -> set[str]:
+        return {k for k, rec in self.results.items() if not rec.get("retry")}
 
     def add(self, run: Run, result: dict) -> dict:
         rec = {"key": run.key, "run": run.index, "values": run.values, **result}
@@ -616,7 +709,8 @@ class Store:
         with contextlib.suppress(OSError):
             self._file.flush()
             os.fsync(self._file.fileno())
-        self._file.close()
+        with contextlib.suppress(OSError):
+            self._file.close()
         self._lock.close()
 
 
@@ -862,15 +956,17 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
         raise SpecError([f"{fmu}: not the FMU the sweep was planned with"])
     store = Store(out)
     try:
-        todo = [r for r in sweep.runs if r.key not in store.results]
-        reused = len(sweep.runs) - len(todo)
+        finished = store.finished
+        unique = {r.key: r for r in sweep.runs}  # identical runs are run once
+        todo = [r for k, r in unique.items() if k not in finished]
+        reused = len(unique) - len(todo)
         if store.torn:
             log(f"{store.path}: {store.torn} unreadable line(s) ignored (their runs are redone)")
         context = {"base_text": sweep.base_text, "base_source": str(sweep.base_path),
-                   "fmu": str(fmu)}
-        counts = {"failed": sum(not store.results[r.key]["metrics"]["passed"]
-                                for r in sweep.runs if r.key in store.results)}
-        bar = tqdm(total=len(sweep.runs), initial=reused, unit="run", desc=sweep.name,
+                   "fmu": str(fmu), "code": sweep.code}
+        counts = {"failed": sum(not store.results[k]["metrics"]["passed"]
+                                for k in unique if k in finished)}
+        bar = tqdm(total=len(unique), initial=reused, unit="run", desc=sweep.name,
                    disable=(not progress) if progress is not None else None, smoothing=0.1,
                    dynamic_ncols=True)
         bar.set_postfix(failed=counts["failed"], refresh=False)
@@ -888,6 +984,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
 
         t0 = time.perf_counter()
         interrupted = False
+        aborted: SpecError | None = None
         try:
             if todo:
                 if scheduler:
@@ -896,6 +993,9 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
                     _run_local(todo, context, workers or os.cpu_count() or 1, done, log)
         except KeyboardInterrupt:
             interrupted = True
+        except SpecError as e:  # the cluster failed: what is done is kept and written
+            aborted = SpecError([*e.lines, f"{executed} runs done are kept in {out}; run the "
+                                 "same command again to do the rest"])
         finally:
             bar.close()
         wall = time.perf_counter() - t0
@@ -914,6 +1014,8 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
             files += write_sweep_figures(summary, rows, out)
     finally:
         store.close()
+    if aborted is not None:
+        raise aborted
     output = SweepOutput(summary, rows, files, executed, reused, interrupted)
     if interrupted:
         raise SweepInterrupted(output)

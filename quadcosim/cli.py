@@ -187,6 +187,10 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"interrupted: {len(o.rows)} of {o.summary['planned']} runs done (kept in "
               f"{out}); run the same command again to do the rest", file=sys.stderr)
         return 130
+    except KeyboardInterrupt:  # before the runs started, or while the files were written
+        print("interrupted; the runs done are kept: run the same command again",
+              file=sys.stderr)
+        return 130
     s = output.summary
     rate = s["success_rate"]
     print(f"{output.executed} runs done, {output.reused} found done in {out}; "
@@ -204,11 +208,16 @@ def _sweep(args: argparse.Namespace) -> int:
                   f"    {w['command']}")
     for f in output.files:
         print(f"  wrote {f}")
+    status = 0
     if s["meets_expectation"] is False:
         print(f"quadcosim: sweep: success rate {rate:.3f} is below the expected "
               f"{s['expected_success_rate']:g}", file=sys.stderr)
-        return 1
-    return 0
+        status = 1
+    if s["errors"]:
+        print(f"quadcosim: sweep: {s['errors']} run(s) could not run (status error: invalid "
+              "parameters, a crash); see the table's error column", file=sys.stderr)
+        status = 1
+    return status
 
 
 def _analyze(args: argparse.Namespace) -> int:

@@ -169,7 +169,19 @@ def test_values_reach_the_scenario_exactly(v):
     ('scenario = "{base}"\n[axes]\n"sensor.seed" = {{ integers = [0, 9], relative = true }}\n',
      "relative = true needs numbers"),
     ('scenario = "{base}"\n[axes]\n"reference.trajectory.kind" = {{ values = [1.5], '
-     'relative = true }}\n', "relative = true needs a number"),
+     'relative = true }}\n', "relative = true needs a nonzero number"),
+    ('scenario = "{base}"\n[axes]\n"initial.z" = {{ values = [1.5], relative = true }}\n',
+     "it has 0.0"),
+    ('scenario = "{base}"\nseed = -1\nsamples = 2\n[axes]\n"initial.x" = '
+     '{{ uniform = [0, 1] }}\n', "key 'seed'"),
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n[axes.plant]\n'
+     'mass = {{ values = [0.6] }}\n', "gives 'plant.mass' twice"),
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ valuez = [0.5] }}\n',
+     "unknown key 'axes.plant.mass.valuez'"),
+    ('scenario = "{base}"\n[axes]\n"plant.mass" = {{ values = [0.5, nan] }}\n',
+     "finite"),
+    ('scenario = "{base}"\n[axes]\n"initial.x" = {{ linspace = [0.0, 1.0, 30000000] }}\n',
+     "30,000,000 runs planned"),
     ('scenario = "nowhere.toml"\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
      "cannot read"),
     ('scenario = "{base}"\n[axes]\n', "axes"),
@@ -190,6 +202,28 @@ def test_bad_specs_name_the_problem(tmp_path, fmu_path, text, expected):
     proc = cli("sweep", spec, "--out", tmp_path / "out", cwd=tmp_path)
     assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_more_bad_input_is_one_line(tmp_path, fmu_path):
+    (tmp_path / "latin1.toml").write_bytes("name = 'caf\xe9'\n".encode("latin-1"))
+    spec = write_spec(tmp_path, 'scenario = "latin1.toml"\n[axes]\n'
+                      '"plant.mass" = {{ values = [0.5] }}\n')
+    with pytest.raises(SpecError, match="is not UTF-8 text"):
+        load_spec(spec)
+    grid = write_spec(tmp_path, 'scenario = "{base}"\n[axes]\n'
+                      '"plant.mass" = {{ values = [0.5] }}\n', name="grid.toml")
+    with pytest.raises(SpecError, match="no axis is sampled"):
+        load_spec(grid, seed=3)
+    (tmp_path / "a-file").write_text("")
+    for args, expected in [
+            (["--out", tmp_path / "a-file"], "cannot write the sweep here"),
+            (["--scheduler", "not-an-address"], "--scheduler not-an-address"),
+            (["--workers", "0"], "--workers must be >= 1"),
+            (["--samples", "0"], "key 'samples'")]:
+        proc = cli("sweep", grid if "--samples" not in args else write_spec(tmp_path),
+                   *args, cwd=tmp_path, timeout=120)
+        assert proc.returncode == 2 and expected in proc.stderr, (args, proc.stderr)
+        assert "Traceback" not in proc.stderr
 
 
 def test_the_shipped_study_is_a_valid_spec(fmu_path):
@@ -268,6 +302,63 @@ def test_killing_a_dask_worker_mid_sweep(small, tmp_path):
     same_table(folder, tmp_path / "dask")
 
 
+def test_losing_the_scheduler_keeps_what_is_done_and_stores_no_false_errors(small,
+                                                                            tmp_path):
+    """The scheduler process dies mid-sweep: the sweep stops with one error line, the runs
+    done are kept, none of the lost ones is stored as a result, and a rerun on a new
+    cluster completes the same table."""
+    sweep, folder, _ = small
+    started = []
+
+    def cluster_processes():
+        file = tmp_path / f"scheduler-{len(started)}.json"
+        sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                  "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                  "--scheduler-file", str(file)],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 60
+        while not file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        address = json.loads(file.read_text())["address"]
+        work = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                                 "--nworkers", "2", "--nthreads", "1", "--no-dashboard"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        started.extend([sched, work])
+        from distributed import Client
+
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+        return sched, address
+
+    try:
+        sched, address = cluster_processes()
+
+        def kill_scheduler(rec):
+            if sched.poll() is None:
+                sched.kill()
+
+        with pytest.raises(SpecError) as e:
+            run_sweep(sweep, tmp_path / "out", scheduler=address, progress=False,
+                      figures=False, on_result=kill_scheduler)
+        assert f"--scheduler {address}" in e.value.lines[0]
+        assert "run the same command again" in e.value.lines[-1]
+        kept = jsonl_keys(tmp_path / "out")
+        assert 1 <= len(kept) < 12
+        stored = [json.loads(line) for line in
+                  (tmp_path / "out" / "runs.jsonl").read_text().splitlines()]
+        assert all(r["metrics"]["status"] == "completed" for r in stored)
+
+        _, address = cluster_processes()
+        again = run_sweep(sweep, tmp_path / "out", scheduler=address, progress=False)
+        assert again.executed == 12 - len(kept) and again.reused == len(kept)
+        assert sorted(jsonl_keys(tmp_path / "out")) == sorted(r.key for r in sweep.runs)
+        same_table(folder, tmp_path / "out")
+    finally:
+        for p in started:
+            p.kill()
+            p.wait(timeout=30)
+
+
 def test_killing_a_local_worker_mid_sweep(small, tmp_path):
     sweep, folder, _ = small
     killed, logs = [], []
@@ -295,18 +386,26 @@ def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
     out = tmp_path / "out"
     args = [sys.executable, "-m", "quadcosim.cli", "sweep", str(spec), "--out", str(out),
             "--workers", "2", "--no-progress", "--no-figures"]
+    # in a session of its own, so that SIGINT goes to the whole group as a terminal's
+    # Ctrl-C does: the sweep and its pool's processes
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tmp_path)
+                            cwd=tmp_path, start_new_session=True)
     log = out / "runs.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         if log.exists() and len(log.read_text().splitlines()) >= 5:
             break
         time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
+    import psutil
+
+    group = [p for p in psutil.process_iter(["pid"]) if _pgid(p.pid) == proc.pid]
+    assert len(group) >= 3  # the sweep, the fork server, workers
+    os.killpg(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stdout + stderr
-    assert "interrupted" in stderr and "Traceback" not in stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+    gone, alive = psutil.wait_procs(group, timeout=10)
+    assert not alive, f"left behind: {alive}"
     first = jsonl_keys(out)
     assert 5 <= len(first) < total
     assert len(table(out)) == len(first)  # the table of what was done is written
@@ -324,7 +423,14 @@ def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
     same_table(tmp_path / "whole", out)
 
 
-def test_a_torn_last_line_is_redone(small, tmp_path):
+def _pgid(pid: int) -> int | None:
+    try:
+        return os.getpgid(pid)
+    except OSError:
+        return None
+
+
+def test_a_torn_last_line_is_redone_once(small, tmp_path):
     sweep, folder, _ = small
     import shutil
 
@@ -337,6 +443,10 @@ def test_a_torn_last_line_is_redone(small, tmp_path):
     assert again.executed == 1 and again.reused == 11
     assert any("unreadable" in m for m in logs)
     same_table(folder, out)
+    logs.clear()  # the redone run's line stands on its own: nothing torn, nothing redone
+    third = run_sweep(sweep, out, workers=1, progress=False, figures=False, log=logs.append)
+    assert third.executed == 0 and not logs
+    assert sorted(jsonl_keys(out)) == sorted(r.key for r in sweep.runs)
 
 
 def test_a_folder_takes_one_sweep_at_a_time(tmp_path):
