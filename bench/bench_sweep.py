@@ -48,9 +48,11 @@ repeats (best: the highest rate, the lowest time).
 
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
-about 1.5 to 2 minutes on two cores.
+about 3 minutes on two cores (the default --runs is the study's own 500 runs: with
+fewer, the fixed cost of a sweep and the machine's noise weigh more; 200 runs gave
+speed-ups from 1.76 to 2.01 over four runs of the benchmark).
 
-    python bench/bench_sweep.py [--runs 200] [--short-runs 400] [--repeat 3]
+    python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -214,8 +216,9 @@ def _pid_note(label: str, results: list[dict], expected: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=int, default=200,
-                    help="runs of scenarios/robustness.toml per sweep (default 200)")
+    ap.add_argument("--runs", type=int, default=500,
+                    help="runs of scenarios/robustness.toml per sweep (default 500, the "
+                         "study's own)")
     ap.add_argument("--short-runs", type=int, default=400,
                     help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
     ap.add_argument("--repeat", type=int, default=3,
