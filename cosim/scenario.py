@@ -348,13 +348,29 @@ class Scenario(_Strict):
 
 # ---- loading -------------------------------------------------------------------------
 
+def _index(node: list, part: str, key: str) -> int:
+    if not part.isdigit() or int(part) >= len(node):
+        raise ScenarioError([f"--set {key}: {part!r} is not an index of a list of "
+                             f"{len(node)} (0 to {len(node) - 1})"])
+    return int(part)
+
+
 def _set_dotted(d: dict, key: str, value: Any) -> None:
+    """Set a dotted key; a number indexes an existing list (``disturbance.gusts.0.force.0``
+    is the x force of the first gust)."""
     parts = key.split(".")
+    node: Any = d
     for p in parts[:-1]:
-        d = d.setdefault(p, {})
-        if not isinstance(d, dict):
+        if isinstance(node, list):
+            node = node[_index(node, p, key)]
+        else:
+            node = node.setdefault(p, {})
+        if not isinstance(node, dict | list):
             raise ScenarioError([f"--set {key}: {p!r} is not a table"])
-    d[parts[-1]] = value
+    if isinstance(node, list):
+        node[_index(node, parts[-1], key)] = value
+    else:
+        node[parts[-1]] = value
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:

@@ -263,9 +263,12 @@ class Sweep:
 
 def _dig(data: dict, key: str):
     for part in key.split("."):
-        if not isinstance(data, dict) or part not in data:
+        if isinstance(data, list | tuple) and part.isdigit() and int(part) < len(data):
+            data = data[int(part)]
+        elif isinstance(data, dict) and part in data:
+            data = data[part]
+        else:
             return None
-        data = data[part]
     return data
 
 

@@ -248,6 +248,10 @@ def test_verify_checks_every_file_before_running_any(tmp_path):
 @pytest.mark.parametrize("assignment, message", [
     ("controller.a_z1", r"--set 'controller\.a_z1': expected KEY=VALUE, e\.g\. .*"),
     ("name.x=1", r"--set name\.x: 'name' is not a table"),
+    # hover has no gusts: the index makes a table, which is no list of gusts
+    ("disturbance.gusts.0.force.0=1", r".*hover\.toml: key 'disturbance\.gusts': Input should "
+     r"be a valid list"),
+    ("script.0.time=1", r".*hover\.toml: key 'script': Input should be a valid list.*"),
 ])
 def test_bad_set_exits_2(tmp_path, assignment, message):
     proc = cli("run", SCENARIOS / "hover.toml", "--set", assignment, "--out", tmp_path / "o",
@@ -270,6 +274,13 @@ def test_set_values_are_toml_or_bare_strings():
              stop_time=2)
     assert s.controller.a_z1 == 3.0 and s.name == "other"
     assert s.simulation.stop_time == 2.0 and s.simulation.n_steps == 28
+    # a number indexes an existing list
+    g = load(SCENARIOS / "gust.toml", overrides=["disturbance.gusts.0.force.1=-0.2",
+                                                 "disturbance.gusts.0.start=12.5"])
+    assert g.disturbance.gusts[0].force == (0.15, -0.2, 0.0)
+    assert g.disturbance.gusts[0].start == 12.5
+    with pytest.raises(ScenarioError, match=r"'1' is not an index of a list of 1 \(0 to 0\)"):
+        load(SCENARIOS / "gust.toml", overrides=["disturbance.gusts.1.start=1"])
 
 
 # ---- the files of a run, --set and --stop-time ---------------------------------------

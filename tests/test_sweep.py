@@ -582,3 +582,27 @@ def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path):
                "--out", tmp_path / "out", cwd=tmp_path, timeout=120)
     assert proc.returncode == 2 and "cannot connect" in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_gusts_sampled_by_index(tmp_path, fmu_path):
+    """An axis on an element of the base's gust list: the sampled force is the one flown,
+    and a stronger push along x carries the vehicle farther."""
+    spec = write_spec(tmp_path, """
+scenario = "{gust}"
+seed = 2
+samples = 4
+[set]
+"simulation.stop_time" = 16.0
+[axes]
+"disturbance.gusts.0.force.0" = {{ uniform = [0.5, 1.5], relative = true }}
+""", gust=(ROOT / "scenarios" / "gust.toml").as_posix())
+    sweep = load_spec(spec)
+    forces = [r.values["disturbance.gusts.0.force.0"] for r in sweep.runs]
+    assert all(0.075 <= f <= 0.225 for f in forces)  # 0.15 N times 0.5 .. 1.5
+    assert load(ROOT / "scenarios" / "gust.toml",
+                list(sweep.runs[0].overrides)).disturbance.gusts[0].force[0] == forces[0]
+    rows = run_sweep(sweep, tmp_path / "out", workers=2, progress=False, figures=False).rows
+    by_force = sorted((r["disturbance.gusts.0.force.0"], r["max_tracking_error"])
+                      for r in rows)
+    pushed = [e for _, e in by_force]
+    assert pushed == sorted(pushed) and pushed[0] > 0.1
