@@ -129,12 +129,18 @@ def _check(results: Results, columns: list[str]) -> int:
 # --------------------------------------------------------------------------- drawing
 
 
-def _new_figure(size: tuple[float, float], nrows: int):
+def _agg_figure(size: tuple[float, float]) -> Figure:
+    """A figure on its own Agg canvas (no pyplot state)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=size, dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
+    return fig
+
+
+def _new_figure(size: tuple[float, float], nrows: int):
+    fig = _agg_figure(size)
     axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
     for ax in axes:
         ax.grid(True, linewidth=0.5, alpha=0.4)
@@ -288,16 +294,12 @@ def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Pa
     """``success.png`` (the success rate over each swept axis, runs per bar written on it)
     and ``settle_time.png`` (the settle times of the runs that settled), from a sweep's
     summary (``by_axis``) and table rows."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     out_dir = Path(out_dir)
     by_axis = summary["by_axis"]
     n = max(len(by_axis), 1)
     ncols = min(n, 3)
     nrows = math.ceil(n / ncols)
-    fig = Figure(figsize=(4.0 * ncols, 3.0 * nrows + 0.6), dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((4.0 * ncols, 3.0 * nrows + 0.6))
     axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
     for ax, (key, bins) in zip(axes, by_axis.items(), strict=False):
         rates = [np.nan if b["success_rate"] is None else 100 * b["success_rate"]
@@ -325,8 +327,7 @@ def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Pa
                  + "; numbers: runs per bar")
     paths = [_save(fig, out_dir / "success.png")]
 
-    fig = Figure(figsize=(6.0, 4.0), dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = _agg_figure((6.0, 4.0))
     ax = fig.subplots()
     settle = [r["settle_time"] for r in rows if r["settle_time"] is not None]
     if settle:

@@ -7,8 +7,9 @@ axes. An axis is a grid (``values`` or ``linspace``) or a distribution (``unifor
 the numbers factors of the base scenario's value. The runs are the grid points crossed
 with the samples; every grid point sees the same samples (common random numbers).
 
-Each run is a key (a hash of the base scenario's text, its overrides and the FMU), so a
-run's result does not depend on where, when or in which order it ran:
+Each run is a key (a hash of the base scenario's text, its overrides, the FMU and the
+code that computes a run), so a run's result does not depend on where, when or in which
+order it ran:
 
 - the table (``runs.parquet``, ``runs.csv``) is sorted by run number and carries no
   timing, so the same spec and seed give the same table on any backend;
@@ -27,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -36,8 +38,8 @@ import sys
 import time
 import tomllib
 import zlib
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -245,7 +247,6 @@ class Sweep:
     base_text: str
     runs: list[Run]
     fmu_sha: str
-    axis_kinds: dict[str, str] = field(default_factory=dict)  # key -> grid | random
     code: str = ""  # code_digest() of the planning machine
 
     @property
@@ -376,7 +377,7 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
                          "sweep: split the study into several specs"])
     code = code_digest()
     grid_points = [dict(zip(grid_keys, combo, strict=True))
-                   for combo in _product([spec.axes[k].grid() for k in grid_keys])]
+                   for combo in itertools.product(*(spec.axes[k].grid() for k in grid_keys))]
     n_samples = spec.samples or 1
     draws = [{k: spec.axes[k].draw(_stream(spec.seed, s, k)) for k in random_keys}
              for s in range(n_samples)] if random_keys else [{}]
@@ -392,14 +393,7 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
             overrides = tuple(fixed + [f"{k}={toml_value(v)}" for k, v in values.items()])
             digest = hashlib.sha256(json.dumps([base_text, overrides, fmu_sha, code]).encode())
             runs.append(Run(g * n_samples + s, values, overrides, digest.hexdigest()[:20]))
-    kinds = {k: ("random" if a.random else "grid") for k, a in spec.axes.items()}
-    return Sweep(spec, path, base_path, base_text, runs, fmu_sha, kinds, code)
-
-
-def _product(lists: list[list]) -> Iterable[tuple]:
-    import itertools
-
-    return itertools.product(*lists)
+    return Sweep(spec, path, base_path, base_text, runs, fmu_sha, code)
 
 
 def _stream(seed: int, sample: int, key: str) -> np.random.Generator:
@@ -507,6 +501,11 @@ def _pool_execute(overrides) -> dict:
 # ---- backends ------------------------------------------------------------------------
 
 Done = Callable[[Run, dict], None]
+
+
+def local_workers(workers: int | None = None) -> int:
+    """The local pool's size: as asked, else one process per core."""
+    return workers or os.cpu_count() or 1
 
 
 def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
@@ -804,7 +803,7 @@ def _quantiles(values: list[float]) -> dict | None:
 
 def axis_bins(sweep: Sweep, rows: list[dict], key: str, n_bins: int = 8) -> list[dict]:
     """Success per value of a grid axis, or per equal-width bin of a distribution axis."""
-    if sweep.axis_kinds[key] == "grid" or _axis_type(sweep, key) in ("bool", "string"):
+    if not sweep.spec.axes[key].random or _axis_type(sweep, key) in ("bool", "string"):
         groups: dict = {}
         for r in rows:
             groups.setdefault(toml_value(r[key]), []).append(r["passed"])
@@ -993,7 +992,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
                 if scheduler:
                     _run_dask(todo, context, scheduler, done, log)
                 else:
-                    _run_local(todo, context, workers or os.cpu_count() or 1, done, log)
+                    _run_local(todo, context, local_workers(workers), done, log)
         except KeyboardInterrupt:
             interrupted = True
         except SpecError as e:  # the cluster failed: what is done is kept and written

@@ -159,9 +159,13 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    import os
-
-    from quadcosim.cosim.sweep import SpecError, SweepInterrupted, load_spec, run_sweep
+    from quadcosim.cosim.sweep import (
+        SpecError,
+        SweepInterrupted,
+        load_spec,
+        local_workers,
+        run_sweep,
+    )
 
     if args.workers is not None and args.workers < 1:
         print("quadcosim: sweep: --workers must be >= 1", file=sys.stderr)
@@ -174,7 +178,7 @@ def _sweep(args: argparse.Namespace) -> int:
         sweep = load_spec(args.spec, seed=args.seed, samples=args.samples)
         out = args.out or f"results/sweeps/{sweep.name}"
         where = f"the Dask cluster at {args.scheduler}" if args.scheduler else \
-            f"{args.workers or os.cpu_count() or 1} local worker process(es)"
+            f"{local_workers(args.workers)} local worker process(es)"
         print(f"{sweep.name}: {len(sweep.runs)} runs of {sweep.base_path} on {where}, "
               f"into {out}", flush=True)
         output = run_sweep(sweep, out, workers=args.workers, scheduler=args.scheduler,

@@ -289,7 +289,7 @@ def test_killing_a_dask_worker_mid_sweep(small, tmp_path):
         pids = list(client.run(os.getpid).values())
 
         def kill_one(rec):
-            if len(killed) == 0 and rec["run"] is not None:
+            if not killed:
                 os.kill(pids[0], signal.SIGKILL)
                 killed.append(pids[0])
 
