@@ -74,12 +74,36 @@ class Simulation(_Strict):
 
 
 class Initial(_Strict):
+    """The plant's state at t0: the pose and (a vehicle thrown or released while moving)
+    its velocities and Euler-angle rates, each within the FMU's own bounds."""
+
     x: Finite = 0.0
     y: Finite = 0.0
     z: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     psi: Finite = 0.0
     theta: Annotated[float, Field(ge=-1.5, le=1.5)] = 0.0
     phi: Annotated[float, Field(ge=-1.5, le=1.5)] = 0.0
+    vx: Finite = 0.0
+    vy: Finite = 0.0
+    vz: Finite = 0.0
+    psi_dot: Finite = 0.0
+    theta_dot: Finite = 0.0
+    phi_dot: Finite = 0.0
+
+    @model_validator(mode="after")
+    def _fmu_bounds(self):
+        problems = []
+        for key, v in self.model_dump().items():
+            lo, hi = _FMU_BOUNDS[f"{key}0"]
+            if not lo <= v <= hi:
+                problems.append(f"{key} = {v:g} is outside the plant's [{lo:g}, {hi:g}]")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def fmu_params(self) -> dict[str, float]:
+        """The FMU's start values: x -> x0, theta_dot -> theta_dot0, ..."""
+        return {f"{key}0": v for key, v in self.model_dump().items()}
 
 
 class HoldTrajectory(_Strict):
@@ -292,8 +316,8 @@ class Scenario(_Strict):
     def fmu_params(self) -> dict[str, float]:
         i = self.initial
         p = self.plant.fmu_params()
-        p.update({"x0": i.x, "y0": i.y, "z0": i.z, "psi0": i.psi, "theta0": i.theta,
-                  "phi0": i.phi, "solver_step": float(self.simulation.T) / self.plant.substeps})
+        p.update(i.fmu_params())
+        p["solver_step"] = float(self.simulation.T) / self.plant.substeps
         if i.z > 0:
             # a vehicle that starts in the air is flying: its motors turn at its hover speed
             d = Model()

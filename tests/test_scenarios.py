@@ -383,11 +383,30 @@ def test_two_broken_inequalities_are_two_lines(tmp_path):
     ("plant.mass=2000", "mass = 2000 is outside the plant's [0.001, 1000]"),
     ("plant.w_min=1200", "w_min = 1200 must be <= w_max = 1000"),
     ("controller.w_min=1200", "w_min = 1200 must be <= w_max = 1000"),
+    ("initial.z=1e7", "z = 1e+07 is outside the plant's [0, 1e+06]"),
+    ("initial.psi=1001", "psi = 1001 is outside the plant's [-1000, 1000]"),
+    ("initial.x=1e308", "x = 1e+308 is outside the plant's [-1e+06, 1e+06]"),
+    ("initial.theta_dot=101", "theta_dot = 101 is outside the plant's [-100, 100]"),
+    ("initial.vz=-1e4", "vz = -10000 is outside the plant's [-1000, 1000]"),
 ])
 def test_values_the_plant_or_the_controller_would_refuse_are_scenario_errors(override, message):
     with pytest.raises(ScenarioError) as e:
         load(SCENARIOS / "hover.toml", overrides=[override])
     assert len(e.value.lines) == 1 and message in e.value.lines[0]
+
+
+def test_initial_velocities_and_rates_reach_the_plant(fmu_path):
+    """A vehicle released while moving: over the first step (the motors held at hover, so
+    thrust and weight nearly cancel) x, z and phi move by about v T, to O(T^2)."""
+    s = load(SCENARIOS / "hover.toml", stop_time=1 / 14,
+             overrides=["initial.z=1.0", "initial.vx=1.5", "initial.vz=-0.5",
+                        "initial.phi_dot=0.3", "reference.z=1.0"])
+    out = run_scenario(s, None, progress=False, figures=False, fmu=fmu_path)
+    T = 1 / 14
+    assert out.data["x"][-1] - s.initial.x == pytest.approx(1.5 * T, abs=0.02)
+    assert out.data["z"][-1] == pytest.approx(1.0 - 0.5 * T, abs=0.02)
+    assert out.data["phi"][-1] == pytest.approx(0.3 * T, abs=0.01)
+    assert out.data["vx"][0] == 1.5 and out.data["phi_dot"][0] == 0.3
 
 
 def test_a_unit_failing_in_setup_is_a_failed_run_with_a_summary(tmp_path):
