@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 #: The four control inputs of section 4.1, each manual or automatic.
 AXES = ("throttle", "yaw", "pitch", "roll")
@@ -255,45 +255,98 @@ class ManualInputs:
     roll: float = 0.0
 
 
-@dataclass
+#: The controller's inputs: the measured pose, the reference, and section 4.1's switches
+#: (armed; each input's mode, 1 manual, 0 automatic; the manual values).
+CONTROLLER_INPUTS = ("x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref",
+                     "psi_ref", "vx_ref", "vy_ref", "vz_ref", "armed",
+                     "mode_throttle", "mode_yaw", "mode_pitch", "mode_roll",
+                     "manual_throttle", "manual_yaw", "manual_pitch", "manual_roll")
+_ARMED = CONTROLLER_INPUTS.index("armed")
+_MODE = {a: CONTROLLER_INPUTS.index(f"mode_{a}") for a in AXES}
+_MANUAL = {a: CONTROLLER_INPUTS.index(f"manual_{a}") for a in AXES}
+
+
+class _ManualView:
+    """``controller.manual``: the manual-value inputs by axis name."""
+
+    __slots__ = ("_inputs",)
+
+    def __init__(self, inputs: list[float]):
+        object.__setattr__(self, "_inputs", inputs)
+
+    def __getattr__(self, axis):
+        if axis in _MANUAL:
+            return self._inputs[_MANUAL[axis]]
+        raise AttributeError(axis)
+
+    def __setattr__(self, axis, value):
+        if axis not in _MANUAL:
+            raise AttributeError(f"no manual input {axis!r}; inputs: {', '.join(AXES)}")
+        self._inputs[_MANUAL[axis]] = float(value)
+
+
 class ControllerUnit:
     """The sampled controller as a co-simulation unit.
 
-    Inputs: the measured pose (x, y, z, psi, theta, phi) and the reference (setpoint and
-    its velocity). Outputs: the four motor speed commands, and what the law computed (see
-    ``OUTPUTS``: u [N] and tau~ [rad/s^2] of (24)-(26), (61), (66), the (67) derivatives,
-    the nu's of (39), (49), (56), and which saturation levels are active).
+    Inputs: the measured pose (x, y, z, psi, theta, phi), the reference (setpoint and
+    its velocity), and the switches of section 4.1: ``armed`` (0: the motors are
+    commanded to stop), ``mode_<axis>`` (1: the input is manual, 0: the law computes it)
+    and ``manual_<axis>`` (the manual values: throttle u [N]; yaw, pitch, roll tau~
+    [rad/s^2]). A vehicle unit drives the reference and the switches through
+    connections; without one, the switches keep the values given here (``modes``,
+    ``manual``, ``armed``) unless a scenario's script changes them at a communication
+    point. Outputs: the four motor speed commands, and what the law computed (see
+    ``OUTPUTS``: u [N] and tau~ [rad/s^2] of (24)-(26), (61), (66), the (67)
+    derivatives, the nu's of (39), (49), (56), and which saturation levels are active).
     ``do_step(k, t, h)`` samples the inputs at t = k T and computes the commands that the
     master hands to the plant at the next communication point (the loop's one-step delay).
     """
 
-    gains: Gains
-    model: Model
-    T: float
-    modes: dict[str, str] = field(default_factory=lambda: dict.fromkeys(AXES, "auto"))
-    manual: ManualInputs = field(default_factory=ManualInputs)
-    name: str = "controller"
-    min_tilt_cos: float = 0.5
-    armed: bool = True  # disarmed: the motors are commanded to stop
-
-    INPUTS = ("x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref", "psi_ref",
-              "vx_ref", "vy_ref", "vz_ref")
+    feedthrough = False
+    INPUTS = CONTROLLER_INPUTS
     OUTPUTS = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd", "u", "tau_psi", "tau_theta",
                "tau_phi", "x_dot", "y_dot", "z_dot", "psi_dot", "theta_dot", "phi_dot",
                "nu1_theta", "nu2_theta", "nu3_theta", "nu1_phi", "nu2_phi", "nu3_phi",
                "sat1_theta", "sat2_theta", "sat3_theta", "sat4_theta",
                "sat1_phi", "sat2_phi", "sat3_phi", "sat4_phi", "alloc_limited")
 
-    def __post_init__(self):
-        self.gains.check()
-        for axis, mode in self.modes.items():
-            if axis not in AXES or mode not in ("auto", "manual"):
-                raise ValueError(f"mode of {axis!r} must be 'auto' or 'manual', got {mode!r}")
+    def __init__(self, gains: Gains, model: Model, T: float,
+                 modes: dict[str, str] | None = None, manual: ManualInputs | None = None,
+                 name: str = "controller", min_tilt_cos: float = 0.5, armed: bool = True):
+        gains.check()
+        self.gains, self.model, self.T = gains, model, T
+        self.name, self.min_tilt_cos = name, min_tilt_cos
         self.inputs = [0.0] * len(self.INPUTS)
         self.outputs = [0.0] * len(self.OUTPUTS)
+        for axis, mode in (modes or {}).items():
+            self.set_mode(axis, mode)
+        manual = manual or ManualInputs()
+        for axis in AXES:
+            self.inputs[_MANUAL[axis]] = float(getattr(manual, axis))
+        self.armed = armed
         self._prev: list[float] | None = None
         self._chain_t = [0.0] * 7
         self._chain_p = [0.0] * 7
+
+    @property
+    def armed(self) -> bool:
+        """The ``armed`` input (disarmed: the motors are commanded to stop)."""
+        return self.inputs[_ARMED] >= 0.5
+
+    @armed.setter
+    def armed(self, value: bool) -> None:
+        self.inputs[_ARMED] = 1.0 if value else 0.0
+
+    @property
+    def modes(self) -> dict[str, str]:
+        """The modes of the four inputs, from the ``mode_*`` inputs (a copy)."""
+        i = self.inputs
+        return {a: "manual" if i[_MODE[a]] >= 0.5 else "auto" for a in AXES}
+
+    @property
+    def manual(self) -> _ManualView:
+        """The ``manual_*`` inputs by axis name (``controller.manual.yaw``)."""
+        return _ManualView(self.inputs)
 
     def setup(self, t0: float) -> None:
         """Initial data of the loop break: before its first sample the controller asks for
@@ -308,12 +361,14 @@ class ControllerUnit:
         self.gains = gains
 
     def set_mode(self, axis: str, mode: str) -> None:
+        """Set the ``mode_<axis>`` input (for a switch that no connection drives)."""
         if axis not in AXES or mode not in ("auto", "manual"):
             raise ValueError(f"mode of {axis!r} must be 'auto' or 'manual', got {mode!r}")
-        self.modes[axis] = mode
+        self.inputs[_MODE[axis]] = 1.0 if mode == "manual" else 0.0
 
     def do_step(self, k: int, t: float, h: float) -> None:
-        x, y, z, psi, theta, phi, x_r, y_r, z_r, psi_r, vx_r, vy_r, vz_r = self.inputs
+        (x, y, z, psi, theta, phi, x_r, y_r, z_r, psi_r, vx_r, vy_r, vz_r, armed,
+         m_thr, m_yaw, m_pitch, m_roll, u_man, yaw_man, pitch_man, roll_man) = self.inputs
         T = self.T
         prev = self._prev if self._prev is not None else self.inputs
         # (67): backward differences of the sampled pose; the first sample has none
@@ -340,15 +395,14 @@ class ControllerUnit:
         tau_phi = nested_saturation(phi, phid, ey, evy, g, gains.M_phi, 1.0, self._chain_p)
 
         # section 4.1: any input may be manual
-        modes, manual = self.modes, self.manual
-        if modes["throttle"] == "manual":
-            u = manual.throttle
-        if modes["yaw"] == "manual":
-            tau_psi = manual.yaw
-        if modes["pitch"] == "manual":
-            tau_theta = manual.pitch
-        if modes["roll"] == "manual":
-            tau_phi = manual.roll
+        if m_thr >= 0.5:
+            u = u_man
+        if m_yaw >= 0.5:
+            tau_psi = yaw_man
+        if m_pitch >= 0.5:
+            tau_theta = pitch_man
+        if m_roll >= 0.5:
+            tau_phi = roll_man
 
         # (15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~, then to the body axes, (7)
         tr = (math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi))
@@ -356,7 +410,7 @@ class ControllerUnit:
         w, limited = allocate(u, _body_moments(tr, tau), model)
 
         o = self.outputs
-        o[0:4] = w if self.armed else (0.0, 0.0, 0.0, 0.0)
+        o[0:4] = w if armed >= 0.5 else (0.0, 0.0, 0.0, 0.0)
         o[4:8] = (u, tau_psi, tau_theta, tau_phi)
         o[8:14] = (xd, yd, zd, psid, thetad, phid)
         ct, cp = self._chain_t, self._chain_p

@@ -64,7 +64,7 @@ def _ideal_loop(scenario, n_steps):
     applied = (m * g, (0.0, 0.0, 0.0))  # the controller's initial data: hover thrust
     poses = [state[:6]]
     for k in range(n_steps):
-        ctl.inputs[:] = [*state[:6], *ref(k * T)]
+        ctl.inputs[:13] = [*state[:6], *ref(k * T)]
         ctl.do_step(k, k * T, T)
         o = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
         sol = solve_ivp(rhs, (k * T, (k + 1) * T), state, args=applied, method="DOP853",
@@ -103,7 +103,7 @@ def test_commands_lag_the_samples_by_one_step():
     hover = ctl.outputs[:4]
     assert [d[f"w{j}_cmd"][0] for j in range(1, 5)] == hover  # initial data at t_0
     for k in range(n - 1):
-        ctl.inputs[:] = [*(d[v][k] for v in POSE), *ref(k * T)]
+        ctl.inputs[:13] = [*(d[v][k] for v in POSE), *ref(k * T)]
         ctl.do_step(k, k * T, T)
         recorded = [d[f"w{j}_cmd"][k + 1] for j in range(1, 5)]
         assert recorded == pytest.approx(ctl.outputs[:4], rel=1e-12), f"k = {k}"

@@ -131,7 +131,7 @@ def _controller(**kw):
 
 
 def _sample(ctl, pose, ref=(0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0)):
-    ctl.inputs[:] = [*pose, *ref]
+    ctl.inputs[:13] = [*pose, *ref]  # the switches (armed, modes, manual) stay
     ctl.do_step(0, 0.0, 1 / 14)
     return dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
 
