@@ -13,12 +13,13 @@ from pathlib import Path
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
 
-#: results.csv: column -> "unit.variable". SI units, the paper's frame (z up).
-#: u and tau_* are the controller's inputs of (24)-(26), (61), (66): thrust [N] and
-#: tau~ [rad/s^2]; thrust is what the plant's motors actually produce.
+#: results.csv: column -> "unit.variable" (an output, or else an input). SI units, the
+#: paper's frame (z up). The reference is what the controller was given (by the
+#: reference unit, or the vehicle). u and tau_* are the controller's inputs of (24)-(26),
+#: (61), (66): thrust [N] and tau~ [rad/s^2]; thrust is what the plant's motors produce.
 COLUMNS = {
     **{v: f"plant.{v}" for v in ("x", "y", "z", "psi", "theta", "phi")},
-    **{v: f"reference.{v}" for v in ("x_ref", "y_ref", "z_ref", "psi_ref")},
+    **{v: f"controller.{v}" for v in ("x_ref", "y_ref", "z_ref", "psi_ref")},
     **{v: f"controller.{v}" for v in ("u", "tau_psi", "tau_theta", "tau_phi")},
     **{f"w{i}": f"plant.w{i}" for i in range(1, 5)},
     **{f"w{i}_cmd": f"controller.w{i}_cmd" for i in range(1, 5)},
@@ -50,7 +51,10 @@ class Recorder(Observer):
         for ref in self.columns.values():
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
-            self._ports.append((unit, unit.OUTPUTS.index(var)))
+            if var in unit.OUTPUTS:
+                self._ports.append((unit.outputs, unit.OUTPUTS.index(var)))
+            else:
+                self._ports.append((unit.inputs, unit.INPUTS.index(var)))
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
@@ -58,7 +62,7 @@ class Recorder(Observer):
             self._file.flush()
 
     def on_step(self, master: Master, k: int, t: float) -> None:
-        row = [u.outputs[i] for u, i in self._ports]
+        row = [values[i] for values, i in self._ports]
         if self.keep:
             self.data["time"].append(t)
             for name, v in zip(self.columns, row, strict=True):
@@ -207,6 +211,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
     summary = summarize(recorder.data, scenario, result)
+    vehicle = master.by_name.get("vehicle")
+    if vehicle is not None:
+        summary["vehicle"] = vehicle.report()
     files = []
     if out is not None:
         files.append(out / "results.csv")

@@ -16,9 +16,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from quadcosim.fmu.variables import REALS as FMU_REALS
 
-from .controller import AXES, ControllerUnit, Gains, ManualInputs, Model
+from . import vehicle as veh
+from .controller import AXES, ControllerUnit, Gains, ManualInputs, Model, gains_from_mapping
+from .params import GAIN_KEYS, ParamStore, specs
 from .reference import Circle, Hold, Line, Waypoints
 from .units import DisturbanceUnit, Gust, PlantUnit, ReferenceUnit, SensorUnit
+from .vehicle import FlightMode, MissionItem, VehicleUnit
 
 _FMU_BOUNDS = {v.name: (v.min, v.max) for v in FMU_REALS if v.causality == "parameter"}
 _FMU_START = {v.name: v.start for v in FMU_REALS if v.causality == "parameter"}
@@ -272,11 +275,102 @@ class DisturbanceSection(_Strict):
     gusts: list[GustSection] = []
 
 
+#: The vehicle's commands a script may give, and the arguments each takes
+COMMAND_ARGS = {"arm": ("force",), "disarm": ("force",), "takeoff": ("altitude", "psi"),
+                "land": (), "rtl": (), "hold": (), "goto": ("x", "y", "z", "psi"),
+                "mission": (), "mode": ("mode",)}
+Command = Literal["arm", "disarm", "takeoff", "land", "rtl", "hold", "goto", "mission", "mode"]
+ModeName = Literal[tuple(m.value for m in FlightMode)]
+Altitude = Annotated[float, Field(ge=veh.TAKEOFF_MIN, le=veh.TAKEOFF_MAX, allow_inf_nan=False)]
+
+
 class ScriptEvent(_Strict):
     time: NonNegative
     modes: dict[Literal["throttle", "yaw", "pitch", "roll"], Mode] = {}
     manual: dict[Literal["throttle", "yaw", "pitch", "roll"], Finite] = {}
     reference: dict[Literal["x", "y", "z", "psi"], Finite] = {}
+    # a command to the vehicle, and its arguments
+    command: Command | None = None
+    altitude: Altitude | None = None  # takeoff: above home [m]
+    x: Finite | None = None  # goto [m]
+    y: Finite | None = None
+    z: Annotated[float, Field(ge=0.05, le=veh.MAX_ALT, allow_inf_nan=False)] | None = None
+    psi: Finite | None = None  # goto, takeoff: the heading [rad]
+    mode: ModeName | None = None
+    force: bool | None = None  # arm, disarm: anywhere
+
+    @model_validator(mode="after")
+    def _arguments(self):
+        given = [k for k in ("altitude", "x", "y", "z", "psi", "mode", "force")
+                 if getattr(self, k) is not None]
+        cmd = self.command
+        if cmd is None:
+            if given:
+                raise ValueError(f"{', '.join(given)} without a command (command = ...)")
+            return self
+        allowed = COMMAND_ARGS[cmd]
+        extra = [k for k in given if k not in allowed]
+        if extra:
+            takes = ", ".join(allowed) if allowed else "no arguments"
+            raise ValueError(f"command '{cmd}' takes {takes}, not {', '.join(extra)}")
+        if cmd == "goto":
+            missing = [k for k in ("x", "y", "z") if getattr(self, k) is None]
+            if missing:
+                raise ValueError(f"command 'goto' needs x, y and z (missing {', '.join(missing)})")
+            if math.hypot(self.x, self.y) > veh.MAX_RANGE:
+                raise ValueError(f"command 'goto': x, y more than {veh.MAX_RANGE:g} m away")
+        if cmd == "mode" and self.mode is None:
+            raise ValueError("command 'mode' needs mode = one of "
+                             + ", ".join(m.value for m in FlightMode))
+        return self
+
+    def vehicle_command(self) -> tuple[str, dict]:
+        """The command as the vehicle takes it: (name, arguments)."""
+        cmd = self.command
+        if cmd in ("arm", "disarm"):
+            return cmd, {"force": bool(self.force)}
+        if cmd == "takeoff":
+            return cmd, {"altitude": self.altitude, "yaw": self.psi}
+        if cmd == "goto":
+            return cmd, {"x": self.x, "y": self.y, "z": self.z, "psi": self.psi}
+        if cmd == "mode":
+            return cmd, {"mode": self.mode}
+        return cmd, {}
+
+
+Speed = Annotated[float, Field(ge=0.01, le=5.0, allow_inf_nan=False)]
+
+
+class MissionItemSection(_Strict):
+    """A waypoint, in the paper's frame."""
+
+    x: Finite
+    y: Finite
+    z: Annotated[float, Field(ge=0, le=veh.MAX_ALT, allow_inf_nan=False)]
+    loiter: Annotated[float, Field(ge=0, le=3600, allow_inf_nan=False)] = 0.0  # [s]
+    acceptance_radius: Annotated[float, Field(ge=0.01, le=10.0, allow_inf_nan=False)] | None \
+        = None  # [m]; default QC_ACC_RAD
+    speed: Speed | None = None  # of the leg to this item [m/s]
+    psi: Finite | None = None  # heading on the leg and at the item [rad]
+
+    @model_validator(mode="after")
+    def _range(self):
+        if math.hypot(self.x, self.y) > veh.MAX_RANGE:
+            raise ValueError(f"x, y more than {veh.MAX_RANGE:g} m away")
+        return self
+
+
+class MissionSection(_Strict):
+    items: list[MissionItemSection] = Field(min_length=1)
+    speed: Speed | None = None  # of every leg without its own [m/s]; default QC_MIS_SPEED
+
+    def build(self) -> list[MissionItem]:
+        return [MissionItem(it.x, it.y, it.z, loiter=it.loiter,
+                            acceptance_radius=it.acceptance_radius,
+                            speed=it.speed if it.speed is not None else self.speed,
+                            yaw=it.psi) for it in self.items]
+
+
 
 
 class Expect(_Strict):
@@ -297,6 +391,10 @@ class Expect(_Strict):
     max_tracking_error: Positive | None = None  # horizontal error after tracking_after
     tracking_after: NonNegative = 0.0
     completes: bool = True  # the run ends without a unit failing
+    # the vehicle's mission
+    mission_reached: bool = False  # every [mission] item reached, in order
+    mission_within: Positive | None = None  # the last item reached by then [s]
+    home_within: Positive | None = None  # ends landed and disarmed, this near home [m]
 
 
 class Scenario(_Strict):
@@ -310,7 +408,66 @@ class Scenario(_Strict):
     sensor: SensorSection = SensorSection()
     disturbance: DisturbanceSection = DisturbanceSection()
     script: list[ScriptEvent] = []
+    mission: MissionSection | None = None
+    params: dict[str, float] = {}
     expect: Expect | None = None
+
+    @field_validator("params")
+    @classmethod
+    def _params(cls, v):
+        store = ParamStore(specs(dict.fromkeys(GAIN_KEYS.values(), 1.0)))
+        problems = []
+        for name, value in v.items():
+            if name in GAIN_KEYS:
+                problems.append(f"{name} is a gain of the law: set "
+                                f"controller.{GAIN_KEYS[name]}")
+            else:
+                why = store.validate(name, value)
+                if why:
+                    problems.append(why)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return v
+
+    # ---- the vehicle ---------------------------------------------------------------
+    @property
+    def has_vehicle(self) -> bool:
+        """Whether a vehicle unit flies the scenario: it has a [mission], [params] or a
+        script command."""
+        return self.mission is not None or bool(self.params) or \
+            any(ev.command is not None for ev in self.script)
+
+    def vehicle_problems(self) -> list[tuple[str, str]]:
+        """What a scenario with a vehicle cannot also have (and the vehicle's criteria
+        without one), as (key, message)."""
+        e = self.expect
+        if not self.has_vehicle:
+            if e is not None and e.home_within is not None:
+                return [("expect.home_within", "there is no vehicle (no commands, [mission] "
+                         "or [params]) to land")]
+            return []
+        out = []
+        if self.reference.trajectory is not None:
+            out.append(("reference.trajectory", "the vehicle flies this scenario (it has "
+                        "commands, a [mission] or [params]): give the path as a [mission]"))
+        e = self.expect
+        if e is not None and self.mission is None:
+            for key in ("mission_reached", "mission_within"):
+                if getattr(e, key):
+                    out.append((f"expect.{key}", "there is no [mission] to check"))
+        for i, ev in enumerate(self.script):
+            if ev.reference:
+                out.append((f"script.{i}.reference", "the vehicle flies this scenario: "
+                            "move it with command = \"goto\""))
+        return out
+
+    def params_store(self) -> ParamStore:
+        """The vehicle's parameters: the [controller]'s gains and the [params] table."""
+        store = ParamStore(specs(self.controller.gains().as_mapping()),
+                           lambda g: gains_from_mapping(g).check())
+        for name, value in self.params.items():
+            store.set(name, value)
+        return store
 
     # ---- the system it describes ---------------------------------------------------
     def fmu_params(self) -> dict[str, float]:
@@ -341,10 +498,25 @@ class Scenario(_Strict):
         pose = ("x", "y", "z", "psi", "theta", "phi")
         conns = [(f"plant.{v}", f"sensor.{v}") for v in pose]
         conns += [(f"sensor.{v}", f"controller.{v}") for v in pose]
-        conns += [(f"reference.{v}", f"controller.{v}") for v in ReferenceUnit.OUTPUTS]
         conns += [(f"controller.w{i}_cmd", f"plant.w{i}_cmd") for i in range(1, 5)]
         conns += [(f"disturbance.{v}", f"plant.{v}") for v in DisturbanceUnit.OUTPUTS]
-        return [plant, sensor, reference, disturbance, controller], conns
+        if not self.has_vehicle:
+            conns += [(f"reference.{v}", f"controller.{v}") for v in ReferenceUnit.OUTPUTS]
+            return [plant, sensor, reference, disturbance, controller], conns
+        # the vehicle drives the reference and the controller's switches; it knows the
+        # plant's position, yaw and velocity (an ideal estimate)
+        flying = self.initial.z > 0
+        r = self.reference
+        vehicle = VehicleUnit(
+            self.params_store(), hover_thrust=c.mass * c.g, armed=flying,
+            hold=(r.x, r.y, r.z, r.psi) if flying else None,
+            modes=c.modes.model_dump(), manual=c.manual.model_dump(),
+            mission=self.mission.build() if self.mission else (),
+            on_gains=lambda g: controller.set_gains(gains_from_mapping(g)))
+        controller.armed = flying
+        conns += [(f"plant.{v}", f"vehicle.{v}") for v in VehicleUnit.INPUTS]
+        conns += [(f"vehicle.{v}", f"controller.{v}") for v in VehicleUnit.CONTROL]
+        return [plant, sensor, vehicle, disturbance, controller], conns
 
     def script_runner(self, T: Fraction):
         """script(master, k): apply the scenario's events at their communication points."""
@@ -352,6 +524,18 @@ class Scenario(_Strict):
         for ev in self.script:
             k = int(round(Fraction(ev.time).limit_denominator(10**9) / T))
             by_step.setdefault(k, []).append(ev)
+
+        if self.has_vehicle:
+            def command(master, k):
+                vehicle = master.by_name["vehicle"]
+                for ev in by_step.get(k, ()):  # applied by the vehicle at this point
+                    if ev.modes or ev.manual:
+                        vehicle.submit("axes", modes=dict(ev.modes), manual=dict(ev.manual))
+                    if ev.command is not None:
+                        name, args = ev.vehicle_command()
+                        vehicle.submit(name, **args)
+
+            return command if by_step else None
 
         def run(master, k):
             for ev in by_step.get(k, ()):
@@ -466,10 +650,10 @@ def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = N
         scenario = Scenario.model_validate(data)
     except ValidationError as e:
         raise ScenarioError(_format_errors(source, e)) from None
-    problems = scenario.controller.gains().problems()
+    problems = [(f"controller.{key}", msg) for key, msg in scenario.controller.gains().problems()]
+    problems += scenario.vehicle_problems()
     if problems:
-        raise ScenarioError([f"{source}: key 'controller.{key}': {msg}"
-                             for key, msg in problems])
+        raise ScenarioError([f"{source}: key '{key}': {msg}" for key, msg in problems])
     return scenario
 
 

@@ -77,7 +77,35 @@ def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
     if exp.max_tracking_error is not None:
         le(f"tracking error after {exp.tracking_after:g} s [m]",
            summary["max_tracking_error"], exp.max_tracking_error)
+    _mission_checks(exp, summary.get("vehicle"), add, le)
     return checks
+
+
+def _mission_checks(exp, vehicle: dict | None, add, le) -> None:
+    """The vehicle's criteria: every mission item reached, in order (and by when), and
+    the end: landed and disarmed at home."""
+    if vehicle is None:
+        if exp.mission_reached or exp.mission_within is not None or \
+                exp.home_within is not None:
+            add("vehicle", "a vehicle", "none", False)
+        return
+    n = vehicle["mission_items"]
+    seqs = [r["seq"] for r in vehicle["reached"]]
+    in_order = n > 0 and seqs == list(range(n))
+    if exp.mission_reached:
+        add("mission items reached in order", ", ".join(map(str, range(n))),
+            ", ".join(map(str, seqs)) if seqs else "none", in_order)
+    if exp.mission_within is not None:
+        le("last mission item reached at [s]",
+           vehicle["reached"][-1]["t"] if in_order else None, exp.mission_within)
+    if exp.home_within is not None:
+        landed = vehicle["landed"] == "on_ground" and not vehicle["armed"]
+        d = vehicle["distance_from_home"]
+        add("landed and disarmed at home [m]",
+            f"landed, disarmed, <= {exp.home_within:g} from home",
+            f"{vehicle['landed'].replace('_', ' ')}, "
+            f"{'armed' if vehicle['armed'] else 'disarmed'}, {d:.3g} from home",
+            landed and d <= exp.home_within)
 
 
 def format_table(checks: list[Check]) -> str:

@@ -52,7 +52,7 @@ def read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
 def test_the_scenarios_are_shipped():
     assert {p.stem for p in SCENARIO_FILES} == {
         "hover", "tracking", "paper-gains", "gust", "uncertain-mass", "noisy-sensor",
-        "manual-yaw", "robust-hover"}
+        "manual-yaw", "robust-hover", "mission"}
     for p in SCENARIO_FILES:
         assert load(p).expect is not None, f"{p.name} has no [expect] table"
 
@@ -119,6 +119,10 @@ BROKEN = {
     # a yaw loop 40 times softer: psi is not back within 0.01 rad by t = 22 s
     "manual-yaw": (["controller.a_psi2=0.1"], "settle time (within 0.02 m, 0.01 rad) [s]",
                    set()),
+    # the second waypoint 30 m away: not reached before the return (at 0.5 m/s), which
+    # then cannot bring the vehicle home and land by the end
+    "mission": (["mission.items.1.x=30"], "mission items reached in order",
+                {"last mission item reached at [s]", "landed and disarmed at home [m]"}),
 }
 
 

@@ -1,0 +1,909 @@
+"""The vehicle: a commander and a navigator, as one co-simulation unit.
+
+The **commander** owns arming, the flight mode, the landed state (its landing detector)
+and the failsafes (joystick loss, data link loss, geofence breach, each with the action
+its parameter selects). The **navigator** turns the mode into a setpoint: hold, takeoff,
+land, return to launch, reposition (go to), offboard setpoints, and the mission executive
+(a straight leg to each item at its speed, the next once within its acceptance radius and
+after its loiter time).
+
+The unit's outputs are the controller's reference (position, yaw and reference velocity,
+as ``x_ref ... vz_ref``) and its section 4.1 inputs: ``armed``, the mode of each control
+input (1 manual, 0 automatic) and the manual values. Its inputs are the plant's position,
+yaw and velocity. It is a feedthrough unit: at each communication point it first applies
+the commands queued since the last one (:meth:`VehicleUnit.submit`, thread-safe), then
+runs its logic on the state of that point, then sets its outputs, which the controller
+samples at the same point. So every change, whoever asked for it (a scenario's script, a
+MAVLink ground station, a test), takes effect at one communication point, and nothing
+else writes the reference or the controller's arm, mode and manual inputs.
+
+Everything here is in the paper's frame (z up, metres, radians, seconds of simulated
+time); the transports (``quadcosim.mavlink_bridge``) convert at their wire.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from enum import Enum
+
+from .controller import AXES
+from .params import (
+    ACTION_HOLD,
+    ACTION_LAND,
+    ACTION_NONE,
+    ACTION_RETURN,
+    ACTION_WARN,
+    GAIN_KEYS,
+    LINK_ACTIONS,
+    ParamStore,
+)
+from .reference import Hold, Waypoints
+
+#: Positions the vehicle accepts: within this horizontal distance of the origin [m] ...
+MAX_RANGE = 1000.0
+#: ... and at most this high [m]
+MAX_ALT = 100.0
+#: Takeoff altitudes [m] above home
+TAKEOFF_MIN, TAKEOFF_MAX = 0.05, 20.0
+#: The landing detector: below this height [m] and slower than this vertically [m/s] ...
+GROUND_Z, GROUND_VZ = 0.01, 0.05
+#: ... for this long [s]
+LAND_DETECT_S = 1.0
+#: A takeoff (and the climb of a return) is complete within this of its altitude [m]
+ALT_REACHED = 0.05
+#: A return descends once above home and slower than this horizontally [m/s]
+SETTLED_SPEED = 0.05
+#: How fast the vehicle descends to land at most [m/s]
+LAND_SPEED_MAX = 0.3
+#: The command log keeps this many entries (the rest are counted)
+LOG_SIZE = 2000
+
+
+class FlightMode(Enum):
+    """The flight modes (PX4's, by name)."""
+
+    MANUAL = "manual"
+    STABILIZED = "stabilized"
+    ALTCTL = "altctl"
+    POSCTL = "posctl"
+    OFFBOARD = "offboard"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    MISSION = "mission"
+    RTL = "rtl"
+    LAND = "land"
+
+
+#: Modes in which the joystick flies the axes that QC_MAN_* select
+MANUAL_MODES = frozenset({FlightMode.MANUAL, FlightMode.STABILIZED, FlightMode.ALTCTL})
+#: Modes the vehicle flies by itself (PX4's auto modes)
+AUTO_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.MISSION,
+                        FlightMode.RTL, FlightMode.LAND})
+
+
+class LandedState(Enum):
+    ON_GROUND = "on_ground"
+    TAKEOFF = "takeoff"
+    IN_AIR = "in_air"
+    LANDING = "landing"
+
+
+class ItemKind(Enum):
+    WAYPOINT = "waypoint"  # fly there (and loiter, if the item says so)
+    TAKEOFF = "takeoff"  # climb to z; x, y None: where the vehicle is
+    LAND = "land"  # fly to x, y, then land there and disarm
+    SPEED = "speed"  # set the mission speed (no position): done once applied
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """One mission item, in the paper's frame.
+
+    ``loiter`` [s] is how long the vehicle stays within the acceptance radius before the
+    next item; ``acceptance_radius`` [m] (None: QC_ACC_RAD); ``speed`` [m/s] of the leg
+    to this item (None: the mission speed, QC_MIS_SPEED); ``yaw`` [rad] flown on the leg
+    and held at the item (None: the heading at the leg's start).
+    """
+
+    x: float | None = None
+    y: float | None = None
+    z: float = 0.0
+    kind: ItemKind = ItemKind.WAYPOINT
+    loiter: float = 0.0
+    acceptance_radius: float | None = None
+    speed: float | None = None
+    yaw: float | None = None
+
+    def problem(self) -> str | None:
+        """Why the vehicle would refuse the item, or None."""
+        if self.kind is ItemKind.SPEED:
+            if self.speed is None or not (math.isfinite(self.speed) and self.speed > 0):
+                return "a speed item needs a positive speed"
+            return None
+        for name in ("x", "y"):
+            v = getattr(self, name)
+            if v is None and self.kind is not ItemKind.TAKEOFF:
+                return f"{name} is missing"
+            if v is not None and not math.isfinite(v):
+                return f"{name} = {v} is not finite"
+        if not math.isfinite(self.z):
+            return f"z = {self.z} is not finite"
+        if math.hypot(self.x or 0.0, self.y or 0.0) > MAX_RANGE:
+            return f"position out of range (more than {MAX_RANGE:g} m away)"
+        if not -0.01 <= self.z <= MAX_ALT:
+            return f"z = {self.z:g} is outside [0, {MAX_ALT:g}] m"
+        for name, lo, hi in (("loiter", 0.0, 3600.0), ("acceptance_radius", 0.01, 10.0),
+                             ("speed", 0.01, 5.0)):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and lo <= v <= hi):
+                return f"{name} = {v:g} is outside [{lo:g}, {hi:g}]"
+        if self.yaw is not None and not math.isfinite(self.yaw):
+            return f"yaw = {self.yaw} is not finite"
+        return None
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    """What became of a command: accepted, or refused with the reason (the text that a
+    ground station is told)."""
+
+    accepted: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.accepted
+
+
+OK = CommandResult(True)
+
+
+def denied(reason: str) -> CommandResult:
+    return CommandResult(False, reason)
+
+
+@dataclass
+class Pending:
+    """A submitted command; ``result`` (and ``t``) once applied."""
+
+    command: str
+    args: dict
+    on_result: Callable[[CommandResult], None] | None = None
+    result: CommandResult | None = None
+    t: float | None = None
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something the vehicle reports: ``kind`` "text" (``text``, ``severity`` "info" or
+    "warning"), "reached" (mission item ``seq``), "current" (the item now flown, ``seq``)
+    or "mode" (the new flight mode, in ``text``)."""
+
+    t: float
+    kind: str
+    text: str = ""
+    severity: str = "info"
+    seq: int = -1
+
+
+#: Commands: name -> (method, whether it goes into the command log). Setpoint streams,
+#: the joystick and heartbeats arrive many times a second and are not logged.
+COMMANDS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "goto", "mission", "mode",
+            "set_mission", "clear_mission", "set_current", "setpoint", "manual_control",
+            "axes", "param", "speed", "heartbeat")
+UNLOGGED = frozenset({"setpoint", "manual_control", "heartbeat"})
+
+
+class VehicleUnit:
+    """The vehicle as a feedthrough co-simulation unit (see the module's docstring).
+
+    Parameters
+    ----------
+    params : the parameter store (shared with the transports)
+    hover_thrust : the controller's model's m g [N]: mid-stick throttle
+    armed : armed at the start (a vehicle that starts flying)
+    hold : the point (x, y, z, psi) held at the start; None: where the vehicle is
+    modes, manual : the start values of the controller's section 4.1 inputs
+    mission : a stored mission (flown on the "mission" command)
+    on_gains : called with the gains (flat names) when a gain parameter is set
+    """
+
+    feedthrough = True
+    INPUTS = ("x", "y", "z", "psi", "vx", "vy", "vz")
+    OUTPUTS = ("x_ref", "y_ref", "z_ref", "psi_ref", "vx_ref", "vy_ref", "vz_ref",
+               "armed", "mode_throttle", "mode_yaw", "mode_pitch", "mode_roll",
+               "manual_throttle", "manual_yaw", "manual_pitch", "manual_roll",
+               "flight_mode", "landed_state", "mission_seq")
+    #: the outputs that the controller takes (the rest describe the vehicle's state)
+    CONTROL = OUTPUTS[:16]
+
+    def __init__(self, params: ParamStore, *, hover_thrust: float, armed: bool = False,
+                 hold: tuple[float, float, float, float] | None = None,
+                 modes: Mapping[str, str] | None = None,
+                 manual: Mapping[str, float] | None = None,
+                 mission: Iterable[MissionItem] = (),
+                 on_gains: Callable[[dict[str, float]], None] | None = None,
+                 name: str = "vehicle"):
+        self.name = name
+        self.params = params
+        self.hover_thrust = hover_thrust
+        self.on_gains = on_gains
+        self._start_armed = armed
+        self._start_hold = hold
+        self._start_modes = {a: (modes or {}).get(a, "auto") == "manual" for a in AXES}
+        self._start_manual = {a: float((manual or {}).get(a, 0.0)) for a in AXES}
+        self._initial_mission = list(mission)
+        for i, item in enumerate(self._initial_mission):
+            why = item.problem()
+            if why:
+                raise ValueError(f"mission item {i}: {why}")
+        self.inputs = [0.0] * len(self.INPUTS)
+        self.outputs = [0.0] * len(self.OUTPUTS)
+        self._pending: deque[Pending] = deque()
+        #: what the vehicle reports (texts, items reached, ...), drained by transports;
+        #: bounded: a transport that never drains it loses the oldest
+        self.events: deque[Event] = deque(maxlen=4000)
+        self._reset()
+
+    # ---- the unit ------------------------------------------------------------------
+    def _reset(self) -> None:
+        self.events.clear()
+        self.t = 0.0
+        self.armed = self._start_armed
+        self.mode = FlightMode.HOLD
+        self.landed = LandedState.ON_GROUND
+        self.home = (0.0, 0.0, 0.0)
+        self.axis_manual = dict(self._start_modes)
+        self.manual_values = dict(self._start_manual)
+        self.mission: list[MissionItem] = list(self._initial_mission)
+        self.mission_current = 0
+        self.mission_speed: float | None = None  # a SPEED item's speed (None: QC_MIS_SPEED)
+        self.takeoff_alt: float | None = None
+        self.takeoff_yaw: float | None = None
+        self._ref: Callable[[float], tuple] = Hold(0.0, 0.0, 0.0, 0.0)
+        self._target: tuple[float, float, float] | None = None  # the leg's end
+        self._loiter_until: float | None = None
+        self._ground_since: float | None = None
+        self._rtl_phase: str | None = None  # "climb", "return", "land"
+        self.stick = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
+        self._link_t: float | None = None  # the last ground station heartbeat
+        self._link_lost = False
+        self._fence_breached = False
+        self._started = False
+        #: every logged command: {"t", "command", "args", "accepted", "reason"}
+        self.log: list[dict] = []
+        self.log_dropped = 0
+        #: every text the vehicle sent (the first LOG_SIZE): {"t", "text", "severity"}
+        self.texts: list[dict] = []
+        #: mission items reached: [(seq, t)]
+        self.reached: list[tuple[int, float]] = []
+        self.counters: dict[str, int] = {}
+
+    def setup(self, t0: float) -> None:
+        self._reset()
+        self.t = t0
+        if self._start_hold is not None:
+            self._ref = Hold(*self._start_hold)
+        self._write(t0)
+
+    def evaluate(self, k: int, t: float) -> None:
+        self.t = t
+        if not self._started:
+            self._start()
+        pending = self._pending
+        while pending:
+            self._apply(pending.popleft())
+        self._logic(t)
+        self._write(t)
+
+    def terminate(self) -> None:
+        pass
+
+    def _start(self) -> None:
+        """At the first point: the state the plant starts in."""
+        self._started = True
+        x, y, z, psi = self.inputs[:4]
+        self.home = (x, y, 0.0)
+        self.landed = LandedState.IN_AIR if z > GROUND_Z else LandedState.ON_GROUND
+        if self._start_hold is None:
+            self._ref = Hold(x, y, z, psi)
+
+    def _write(self, t: float) -> None:
+        o = self.outputs
+        o[0:7] = self._ref(t)
+        o[7] = 1.0 if self.armed else 0.0
+        am, mv = self.axis_manual, self.manual_values
+        o[8:12] = (float(am["throttle"]), float(am["yaw"]), float(am["pitch"]),
+                   float(am["roll"]))
+        o[12:16] = (mv["throttle"], mv["yaw"], mv["pitch"], mv["roll"])
+        o[16] = float(_MODE_INDEX[self.mode])
+        o[17] = float(_LANDED_INDEX[self.landed])
+        o[18] = float(self.mission_current)
+
+    # ---- the state as the vehicle sees it --------------------------------------------
+    @property
+    def position(self) -> tuple[float, float, float]:
+        return self.inputs[0], self.inputs[1], self.inputs[2]
+
+    @property
+    def psi(self) -> float:
+        return self.inputs[3]
+
+    @property
+    def reference(self) -> tuple:
+        """The reference now: (x, y, z, psi, vx, vy, vz)."""
+        return tuple(self.outputs[0:7])
+
+    # ---- commands --------------------------------------------------------------------
+    def submit(self, command: str, on_result: Callable[[CommandResult], None] | None = None,
+               **args) -> Pending:
+        """Queue a command (thread-safe); it is applied at the next communication point,
+        before the vehicle's logic runs there. ``on_result`` is then called (in the
+        master's thread) with the :class:`CommandResult`, which ``Pending.result`` also
+        holds. Commands and their arguments:
+
+        - ``arm(force=False)``, ``disarm(force=False)``: arming on the ground only (and,
+          in a manual mode with the joystick's throttle, with the stick low); disarming
+          on the ground only; ``force`` does either anywhere;
+        - ``takeoff(altitude=None, yaw=None)``: climb to altitude [m] above home
+          (None: MIS_TAKEOFF_ALT), then hold; accepted disarmed (it climbs once armed);
+        - ``land()``, ``rtl()``, ``hold()``;
+        - ``goto(x=None, y=None, z=None, psi=None)``: fly a straight leg there at
+          QC_MIS_SPEED and hold; a coordinate left None keeps the current one;
+        - ``mission(first=None)``: fly the stored mission from item ``first`` (or the
+          current item); ``set_mission(items)``, ``clear_mission()``, ``set_current(seq)``;
+        - ``mode(mode)``: a :class:`FlightMode` or its name;
+        - ``setpoint(x, y, z, psi=None)``: the offboard setpoint (offboard mode only);
+        - ``manual_control(x, y, z, r)``: the joystick, -1000..1000 (z: throttle 0..1000);
+        - ``axes(modes={}, manual={})``: section 4.1's switches, by axis;
+        - ``param(name, value)``, ``speed(speed)``, ``heartbeat()`` (of a ground station).
+        """
+        if command not in COMMANDS:
+            raise ValueError(f"unknown vehicle command {command!r}; commands: "
+                             f"{', '.join(COMMANDS)}")
+        p = Pending(command, args, on_result)
+        self._pending.append(p)
+        return p
+
+    def _apply(self, p: Pending) -> None:
+        method = getattr(self, f"_cmd_{p.command}")
+        try:
+            inspect.signature(method).bind(**p.args)
+        except TypeError as e:  # wrong or missing arguments
+            result = denied(f"{p.command}: {e}")
+        else:
+            result = method(**p.args)
+        p.result, p.t = result, self.t
+        if p.command not in UNLOGGED:
+            if len(self.log) < LOG_SIZE:
+                self.log.append({"t": self.t, "command": p.command,
+                                 "args": {k: _plain(v) for k, v in p.args.items()},
+                                 "accepted": result.accepted, "reason": result.reason})
+            else:
+                self.log_dropped += 1
+        if not result.accepted and result.reason and p.command not in UNLOGGED:
+            self._text(result.reason, "warning")
+        if p.on_result is not None:
+            p.on_result(result)
+
+    def _count(self, what: str) -> None:
+        self.counters[what] = self.counters.get(what, 0) + 1
+
+    def _text(self, text: str, severity: str = "info") -> None:
+        self.events.append(Event(self.t, "text", text, severity))
+        if len(self.texts) < LOG_SIZE:
+            self.texts.append({"t": self.t, "text": text, "severity": severity})
+
+    # arming
+    def _cmd_arm(self, force: bool = False) -> CommandResult:
+        if self.armed:
+            return OK
+        if self.landed is not LandedState.ON_GROUND and not force:
+            return denied("Arming denied: not on the ground")
+        if self.mode in MANUAL_MODES and self.stick["z"] > 100 and \
+                self.params.values["QC_MAN_THR"]:
+            return denied("Arming denied: throttle not low")
+        self.armed = True
+        x, y, z = self.position
+        if self.landed is LandedState.ON_GROUND:
+            self.home = (x, y, 0.0)  # home is where the vehicle arms (as PX4 sets it)
+            self._hold_here(0.0)
+        else:
+            self._hold_here()
+        self._text("Armed")
+        if self.mode is FlightMode.TAKEOFF:
+            self._start_takeoff()
+        return OK
+
+    def _cmd_disarm(self, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return OK
+        if self.landed is not LandedState.ON_GROUND and not force:
+            return denied("Disarming denied: in the air")
+        self._disarm("Disarmed")
+        return OK
+
+    def _disarm(self, text: str) -> None:
+        self.armed = False
+        self._ground_since = None
+        self._text(text)
+
+    # navigation commands
+    def _cmd_takeoff(self, altitude: float | None = None, yaw: float | None = None) \
+            -> CommandResult:
+        if altitude is None:
+            altitude = self.params.values["MIS_TAKEOFF_ALT"]
+        elif not math.isfinite(altitude):
+            return denied("Takeoff denied: altitude not finite")
+        if not TAKEOFF_MIN <= altitude <= TAKEOFF_MAX:
+            return denied(f"Takeoff denied: altitude {altitude:.2f} m")
+        if yaw is not None and not math.isfinite(yaw):
+            return denied("Takeoff denied: yaw not finite")
+        self.takeoff_alt, self.takeoff_yaw = altitude, yaw
+        self._enter(FlightMode.TAKEOFF)
+        self._start_takeoff()
+        return OK
+
+    def _cmd_land(self) -> CommandResult:
+        if not self.armed:
+            return denied("Land denied: not armed")
+        self._set_mode(FlightMode.LAND)
+        return OK
+
+    def _cmd_rtl(self) -> CommandResult:
+        if not self.armed:
+            return denied("Return denied: not armed")
+        if self.landed is LandedState.ON_GROUND:
+            return denied("Return denied: landed")
+        self._set_mode(FlightMode.RTL)
+        return OK
+
+    def _cmd_hold(self) -> CommandResult:
+        self._set_mode(FlightMode.HOLD)
+        return OK
+
+    def _cmd_goto(self, x: float | None = None, y: float | None = None,
+                  z: float | None = None, psi: float | None = None) -> CommandResult:
+        if not all(v is None or math.isfinite(v) for v in (x, y, z, psi)):
+            return denied("Reposition denied: position not finite")
+        if not self.armed:
+            return denied("Reposition denied: not armed")
+        sx, sy, sz = self.position
+        x = sx if x is None else x
+        y = sy if y is None else y
+        z = sz if z is None else z
+        if math.hypot(x, y) > MAX_RANGE or not 0.05 <= z <= MAX_ALT:
+            return denied("Reposition denied: out of range")
+        self._enter(FlightMode.HOLD)
+        self._leg((x, y, z), self.params.values["QC_MIS_SPEED"],
+                  self.psi if psi is None else psi)
+        return OK
+
+    def _cmd_mode(self, mode: FlightMode | str) -> CommandResult:
+        try:
+            mode = FlightMode(mode)
+        except ValueError:
+            return denied(f"Unknown mode {mode!r}")
+        if mode is FlightMode.MISSION:
+            return self._cmd_mission()
+        if mode is FlightMode.TAKEOFF:
+            return self._cmd_takeoff()
+        if mode is FlightMode.LAND:
+            return self._cmd_land()
+        if mode is FlightMode.RTL:
+            return self._cmd_rtl()
+        self._set_mode(mode)
+        return OK
+
+    # missions
+    def _cmd_mission(self, first: int | None = None) -> CommandResult:
+        if not self.mission:
+            return denied("Mission denied: no mission")
+        if not self.armed:
+            return denied("Mission denied: not armed")
+        if first is not None and 0 <= first < len(self.mission):
+            self.mission_current = first
+        self._enter(FlightMode.HOLD)
+        self._set_mode(FlightMode.MISSION)
+        return OK
+
+    def _cmd_set_mission(self, items: Iterable[MissionItem]) -> CommandResult:
+        items = list(items)
+        for i, item in enumerate(items):
+            why = item.problem() if isinstance(item, MissionItem) else "not a mission item"
+            if why:
+                return denied(f"Mission rejected: item {i}: {why}")
+        self.mission = items
+        self.mission_current = 0
+        self.mission_speed = None
+        if self.mode is FlightMode.MISSION:
+            self._start_mission()
+        return OK
+
+    def _cmd_clear_mission(self) -> CommandResult:
+        self.mission = []
+        self.mission_current = 0
+        if self.mode is FlightMode.MISSION:
+            self._set_mode(FlightMode.HOLD)
+        return OK
+
+    def _cmd_set_current(self, seq: int) -> CommandResult:
+        if not 0 <= seq < len(self.mission):
+            self._event("current", self.mission_current)
+            return denied(f"Mission item {seq} does not exist")
+        self.mission_current = seq
+        if self.mode is FlightMode.MISSION:
+            self._start_mission()
+        self._event("current", self.mission_current)
+        return OK
+
+    # setpoints and the joystick
+    def _cmd_setpoint(self, x: float, y: float, z: float, psi: float | None = None) \
+            -> CommandResult:
+        if self.mode is not FlightMode.OFFBOARD:
+            self._count("setpoint_not_offboard")
+            return denied("Setpoint ignored: not in offboard mode")
+        psi = self.psi if psi is None else psi
+        if not all(math.isfinite(v) for v in (x, y, z, psi)):
+            self._text("setpoint rejected: not finite", "warning")
+            return denied("setpoint rejected: not finite")
+        if z < 0 or z > MAX_ALT or math.hypot(x, y) > MAX_RANGE:
+            self._text("setpoint rejected: out of range", "warning")
+            return denied("setpoint rejected: out of range")
+        self._ref = Hold(x, y, z, psi)
+        return OK
+
+    def _cmd_manual_control(self, x: float, y: float, z: float, r: float) -> CommandResult:
+        if not all(-1000 <= v <= 1000 for v in (x, y, z, r)):  # NaN fails too
+            self._count("manual_out_of_range")
+            return denied("Manual control out of range")
+        self.stick.update({"x": x, "y": y, "z": z, "r": r, "t": self.t})
+        return OK
+
+    def _cmd_axes(self, modes: Mapping[str, str] | None = None,
+                  manual: Mapping[str, float] | None = None) -> CommandResult:
+        for axis, m in (modes or {}).items():
+            if axis not in AXES or m not in ("auto", "manual"):
+                return denied(f"mode of {axis!r} must be 'auto' or 'manual', got {m!r}")
+        for axis, v in (manual or {}).items():
+            if axis not in AXES or not math.isfinite(v):
+                return denied(f"manual {axis!r} must be a finite number, got {v!r}")
+        for axis, m in (modes or {}).items():
+            self.axis_manual[axis] = m == "manual"
+        for axis, v in (manual or {}).items():
+            self.manual_values[axis] = float(v)
+        return OK
+
+    def _cmd_param(self, name: str, value: float) -> CommandResult:
+        reason = self.params.set(name, value)
+        if reason is not None:
+            return denied(f"param rejected: {reason}")
+        if name in GAIN_KEYS and self.on_gains is not None:
+            self.on_gains(self.params.gains())
+        return OK
+
+    def _cmd_speed(self, speed: float) -> CommandResult:
+        if speed == -1 or (math.isfinite(speed) and speed == 0):
+            return OK  # "no change"
+        reason = self.params.set("QC_MIS_SPEED", speed) if math.isfinite(speed) else \
+            "speed not finite"
+        if reason:
+            return denied(f"Speed denied: {reason}")
+        self.mission_speed = None
+        return OK
+
+    def _cmd_heartbeat(self) -> CommandResult:
+        self._link_t = self.t
+        if self._link_lost:
+            self._link_lost = False
+            self._text("Data link regained")
+        return OK
+
+    # ---- the navigator ---------------------------------------------------------------
+    def _enter(self, mode: FlightMode) -> None:
+        """Take the mode without its entry action (the caller sets the setpoint)."""
+        if mode is not self.mode:
+            self.mode = mode
+            self._event("mode", text=mode.value)
+
+    def _event(self, kind: str, seq: int = -1, text: str = "") -> None:
+        self.events.append(Event(self.t, kind, text, "info", seq))
+
+    def _hold_here(self, z: float | None = None) -> None:
+        x, y, sz = self.position
+        self._ref = Hold(x, y, sz if z is None else z, self.psi)
+        self._target = None
+
+    def _leg(self, target: tuple[float, float, float], speed: float, psi: float) -> None:
+        """A straight leg from where the vehicle is to target at speed, then hold."""
+        x, y, z = self.position
+        self._ref = Waypoints(((x, y, max(z, 0.0)), target), speed, self.t, psi)
+        self._target = target
+
+    def _set_mode(self, mode: FlightMode) -> None:
+        """Switch mode, with its entry action; every axis becomes automatic (in a manual
+        mode the joystick's axes turn manual while the stick keeps coming)."""
+        if mode is self.mode:
+            return
+        self._enter(mode)
+        for axis in AXES:
+            self.axis_manual[axis] = False
+        self._rtl_phase = None
+        if mode in (FlightMode.HOLD, FlightMode.POSCTL, FlightMode.OFFBOARD) or \
+                mode in MANUAL_MODES:
+            self._hold_here()
+        elif mode is FlightMode.LAND:
+            self._start_descent()
+        elif mode is FlightMode.MISSION:
+            self._start_mission()
+        elif mode is FlightMode.TAKEOFF:
+            self._start_takeoff()
+        elif mode is FlightMode.RTL:
+            self._start_return()
+
+    def _start_takeoff(self) -> None:
+        alt = self.takeoff_alt if self.takeoff_alt is not None else \
+            self.params.values["MIS_TAKEOFF_ALT"]
+        self.takeoff_alt = alt
+        if self.armed:
+            x, y, _ = self.position
+            psi = self.psi if self.takeoff_yaw is None else self.takeoff_yaw
+            self._ref = Hold(x, y, alt, psi)
+            self.landed = LandedState.TAKEOFF
+
+    def _start_descent(self, at: tuple[float, float] | None = None) -> None:
+        """Descend to the ground here (or above ``at``), for the landing detector."""
+        x, y, z = self.position
+        if at is not None:
+            x, y = at
+        speed = min(self.params.values["QC_MIS_SPEED"], LAND_SPEED_MAX)
+        self._ref = Waypoints(((x, y, z), (x, y, -0.1)), speed, self.t, self.psi)
+        self._target = None
+        self.landed = LandedState.LANDING
+
+    def _start_return(self) -> None:
+        """Return to launch: climb to RTL_RETURN_ALT if lower, fly home, land there."""
+        _, _, z = self.position
+        alt = max(z, self.params.values["RTL_RETURN_ALT"])
+        self._text("Returning to launch")
+        x, y, _ = self.position
+        if z < alt - ALT_REACHED:
+            self._rtl_phase = "climb"
+            self._leg((x, y, alt), self.params.values["QC_MIS_SPEED"], self.psi)
+        else:
+            self._return_leg(alt)
+
+    def _return_leg(self, alt: float) -> None:
+        self._rtl_phase = "return"
+        hx, hy, _ = self.home
+        self._leg((hx, hy, alt), self.params.values["QC_MIS_SPEED"], self.psi)
+
+    def _item_speed(self, item: MissionItem) -> float:
+        if item.speed is not None:
+            return item.speed
+        if self.mission_speed is not None:
+            return self.mission_speed
+        return self.params.values["QC_MIS_SPEED"]
+
+    def _item_point(self, item: MissionItem) -> tuple[float, float, float]:
+        """The item's point (a takeoff without a position climbs where it is)."""
+        x, y, _ = self.position
+        return (x if item.x is None else item.x, y if item.y is None else item.y, item.z)
+
+    def _start_mission(self) -> None:
+        """Fly to the current item: a straight leg from where the vehicle is; the next
+        leg starts once the item is reached."""
+        self._loiter_until = None
+        while self.mission_current < len(self.mission):
+            item = self.mission[self.mission_current]
+            if item.kind is not ItemKind.SPEED:
+                break
+            self.mission_speed = item.speed
+            # an item without a position is done once applied: reached
+            self._reached(self.mission_current)
+            self.mission_current += 1
+        if self.mission_current >= len(self.mission):
+            self._mission_done()
+            return
+        item = self.mission[self.mission_current]
+        self._leg(self._item_point(item), self._item_speed(item),
+                  self.psi if item.yaw is None else item.yaw)
+        self._event("current", self.mission_current)
+
+    def _reached(self, seq: int) -> None:
+        self.reached.append((seq, self.t))
+        self._event("reached", seq)
+
+    def _mission_done(self) -> None:
+        """Hold at the last waypoint (not where the vehicle happens to be)."""
+        last = next((it for it in reversed(self.mission) if it.kind is not ItemKind.SPEED),
+                    None)
+        self.mission_current = max(len(self.mission) - 1, 0)
+        self._text("Mission finished, holding")
+        self._set_mode(FlightMode.HOLD)
+        if last is not None:
+            x, y, z = self._item_point(last)
+            self._ref = Hold(x, y, z, self.psi if last.yaw is None else last.yaw)
+
+    def _mission_progress(self) -> None:
+        if self.mission_current >= len(self.mission):
+            return
+        item = self.mission[self.mission_current]
+        radius = item.acceptance_radius if item.acceptance_radius is not None else \
+            self.params.values["QC_ACC_RAD"]
+        if math.dist(self.position, self._item_point(item)) > radius:
+            return
+        if item.loiter > 0:
+            if self._loiter_until is None:
+                self._loiter_until = self.t + item.loiter
+            if self.t < self._loiter_until:
+                return
+        self._reached(self.mission_current)
+        self.mission_current += 1
+        if item.kind is ItemKind.LAND:
+            self._set_mode(FlightMode.LAND)
+            return
+        if self.mission_current >= len(self.mission):
+            self._mission_done()
+        else:
+            self._start_mission()
+
+    def _return_progress(self) -> None:
+        target = self._target
+        if self._rtl_phase == "climb":
+            if abs(self.position[2] - target[2]) < ALT_REACHED:
+                self._return_leg(target[2])
+        elif self._rtl_phase == "return":
+            # above home, and nearly still: then down (a vehicle still moving would land
+            # beside home)
+            _, _, _, _, vx, vy, _ = self.inputs
+            if math.dist(self.position, target) <= self.params.values["QC_ACC_RAD"] and \
+                    math.hypot(vx, vy) < SETTLED_SPEED:
+                self._rtl_phase = "land"
+                self._start_descent(at=self.home[:2])
+
+    # ---- the commander ---------------------------------------------------------------
+    def _logic(self, t: float) -> None:
+        x, y, z, _psi, _vx, _vy, vz = self.inputs
+        on_ground = z < GROUND_Z and abs(vz) < GROUND_VZ
+        mode = self.mode
+        descending = mode is FlightMode.LAND or (mode is FlightMode.RTL
+                                                 and self._rtl_phase == "land")
+        if mode is FlightMode.TAKEOFF and self.armed and self.takeoff_alt is not None:
+            self.landed = LandedState.TAKEOFF
+            if abs(z - self.takeoff_alt) < ALT_REACHED:
+                self.landed = LandedState.IN_AIR
+                target = self._ref  # keep holding the takeoff point
+                self.takeoff_alt = self.takeoff_yaw = None
+                self._text("Takeoff complete")
+                self._set_mode(FlightMode.HOLD)
+                self._ref = target
+        elif descending:
+            if on_ground:
+                if self._ground_since is None:
+                    self._ground_since = t
+                elif t - self._ground_since >= LAND_DETECT_S:
+                    self.landed = LandedState.ON_GROUND
+                    self._disarm("Landing detected, disarmed")
+                    self._set_mode(FlightMode.HOLD)
+            else:
+                self._ground_since = None
+        elif self.armed and self.landed is not LandedState.TAKEOFF:
+            self.landed = LandedState.ON_GROUND if on_ground else LandedState.IN_AIR
+        if self.mode is FlightMode.MISSION:
+            self._mission_progress()
+        elif self.mode is FlightMode.RTL:
+            self._return_progress()
+        flying = self.armed and self.landed is not LandedState.ON_GROUND
+        if flying:
+            self._check_link(t)
+            self._check_fence(x, y, z)
+        if self.mode in MANUAL_MODES:
+            self._manual_inputs(t)
+
+    def _failsafe(self, action: int, what: str) -> None:
+        """Take a failsafe action (PX4's GF_ACTION numbering), with its text."""
+        if action == ACTION_NONE:
+            return
+        if action == ACTION_WARN:
+            self._text(what, "warning")
+            return
+        if action == ACTION_RETURN and self.landed is not LandedState.ON_GROUND:
+            self._text(f"{what}: returning", "warning")
+            for axis in AXES:
+                self.axis_manual[axis] = False
+            self._set_mode(FlightMode.RTL)
+        elif action == ACTION_LAND:
+            self._text(f"{what}: landing", "warning")
+            for axis in AXES:
+                self.axis_manual[axis] = False
+            self._set_mode(FlightMode.LAND)
+        else:  # hold: here (also when the mode already was hold, flying a leg)
+            self._text(f"{what}: holding", "warning")
+            self._set_mode(FlightMode.HOLD)
+            self._hold_here()
+
+    def _check_link(self, t: float) -> None:
+        if self._link_t is None or self._link_lost:
+            return
+        if t - self._link_t > self.params.values["COM_DL_LOSS_T"]:
+            self._link_lost = True
+            action = LINK_ACTIONS[int(self.params.values["NAV_DLL_ACT"])]
+            self._failsafe(action, "Data link lost")
+
+    def _check_fence(self, x: float, y: float, z: float) -> None:
+        v = self.params.values
+        hor, ver = v["GF_MAX_HOR_DIST"], v["GF_MAX_VER_DIST"]
+        if hor <= 0 and ver <= 0:
+            return
+        hx, hy, hz = self.home
+        out = (hor > 0 and math.hypot(x - hx, y - hy) > hor) or (ver > 0 and z - hz > ver)
+        if out and not self._fence_breached:
+            self._fence_breached = True
+            self._failsafe(int(v["GF_ACTION"]), "Geofence breached")
+        elif not out:
+            self._fence_breached = False
+
+    def _manual_inputs(self, t: float) -> None:
+        s, v = self.stick, self.params.values
+        if s["t"] is None or t - s["t"] > v["COM_RC_LOSS_T"]:
+            if any(self.axis_manual.values()):
+                action = LINK_ACTIONS[int(v["NAV_RCL_ACT"])]
+                if action == ACTION_NONE:
+                    return  # the last stick stays
+                for axis in AXES:
+                    self.axis_manual[axis] = False
+                if action == ACTION_HOLD:  # the mode stays; the axes hold automatically
+                    self._hold_here()
+                    self._text("Manual control lost: holding", "warning")
+                else:
+                    self._failsafe(action, "Manual control lost")
+            return
+        tau = v["QC_MAN_TAU_MAX"]
+        mv = self.manual_values
+        mv["throttle"] = max(0.0, s["z"] / 500.0 * self.hover_thrust)  # mid-stick hovers
+        mv["yaw"] = -s["r"] / 1000.0 * tau  # stick right: clockwise, psi decreases
+        mv["pitch"] = -s["x"] / 1000.0 * tau  # stick forward: nose down, towards +x
+        mv["roll"] = -s["y"] / 1000.0 * tau  # stick right: right side down, towards -y
+        for axis, pname in (("throttle", "QC_MAN_THR"), ("yaw", "QC_MAN_YAW"),
+                            ("pitch", "QC_MAN_PITCH"), ("roll", "QC_MAN_ROLL")):
+            self.axis_manual[axis] = bool(v[pname])
+
+    # ---- what a run reports -------------------------------------------------------------
+    def report(self) -> dict:
+        """The vehicle at the end of a run, the commands and what became of them, the
+        mission items reached and the texts (for summary.json)."""
+        x, y, z = self.position
+        hx, hy, _ = self.home
+        return {
+            "armed": self.armed, "mode": self.mode.value, "landed": self.landed.value,
+            "position": [x, y, z], "home": list(self.home),
+            "distance_from_home": math.hypot(x - hx, y - hy),
+            "mission_items": len(self.mission),
+            "reached": [{"seq": s, "t": t} for s, t in self.reached],
+            "commands": self.log, "commands_not_logged": self.log_dropped,
+            "texts": self.texts,
+        }
+
+
+_MODE_INDEX = {m: i for i, m in enumerate(FlightMode)}
+_LANDED_INDEX = {s: i for i, s in enumerate(LandedState)}
+
+
+def _plain(v):
+    """A command's argument as JSON can hold it."""
+    if isinstance(v, Enum):
+        return v.value
+    if isinstance(v, MissionItem):
+        return {k: _plain(getattr(v, k)) for k in ("x", "y", "z", "kind", "loiter",
+                                                     "acceptance_radius", "speed", "yaw")}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+__all__ = ["AXES", "COMMANDS", "CommandResult", "Event", "FlightMode", "ItemKind",
+           "LandedState", "MANUAL_MODES", "MissionItem", "Pending", "VehicleUnit"]
