@@ -462,6 +462,9 @@ class VehicleUnit:
         return OK
 
     def _cmd_hold(self) -> CommandResult:
+        """Hold here (also in hold mode, flying a leg to a go-to point: it stops)."""
+        if self.mode is FlightMode.HOLD:
+            self._hold_here()
         self._set_mode(FlightMode.HOLD)
         return OK
 
@@ -495,6 +498,8 @@ class VehicleUnit:
             return self._cmd_land()
         if mode is FlightMode.RTL:
             return self._cmd_rtl()
+        if mode is FlightMode.HOLD:
+            return self._cmd_hold()
         self._set_mode(mode)
         return OK
 
