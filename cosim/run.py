@@ -32,6 +32,13 @@ COLUMNS = {
 }
 
 
+#: results.csv's columns of a run with a vehicle, besides COLUMNS: armed (1 or 0), the
+#: flight mode and the landed state (their index in FlightMode and LandedState), the
+#: mission item flown (from 0).
+VEHICLE_COLUMNS = {v: f"vehicle.{v}" for v in ("armed", "flight_mode", "landed_state",
+                                               "mission_seq")}
+
+
 class Recorder(Observer):
     """Writes results.csv row by row as the run goes (flushed every ``flush_every`` rows
     and at the end, whatever the end), and keeps the columns for the summary."""
@@ -202,7 +209,10 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    recorder = Recorder(out / "results.csv" if out else None,
+    columns = COLUMNS
+    if any(u.name == "vehicle" for u in units):
+        columns = {**COLUMNS, **VEHICLE_COLUMNS}
+    recorder = Recorder(out / "results.csv" if out else None, columns,
                         flush_every=1 if realtime else 50)
     obs: list[Observer] = [recorder, *(observers or [])]
     n = scenario.simulation.n_steps

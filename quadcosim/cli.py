@@ -70,6 +70,9 @@ def _run(args: argparse.Namespace) -> int:
     settle = s["settle_time"]
     print(f"  settle time {settle:.2f} s" if settle is not None else "  did not settle",
           f"| final error {s['final_error']:.3g} m" if s["final_error"] is not None else "")
+    for c in s.get("vehicle", {}).get("commands", []):
+        if not c["accepted"]:
+            print(f"  t = {c['t']:.2f} s: {c['command']} refused: {c['reason']}")
     for f in output.files:
         print(f"  wrote {f}")
     return {"completed": 0, "failed": 1}.get(r.status, 130)
