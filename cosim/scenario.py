@@ -482,8 +482,9 @@ class Scenario(_Strict):
             p["w_init"] = math.sqrt(m * g / (4 * k))
         return p
 
-    def build(self, fmu=None):
-        """(units, connections) of the closed loop."""
+    def build(self, fmu=None, vehicle: bool | None = None):
+        """(units, connections) of the closed loop; with a vehicle unit if ``vehicle``
+        (None: if the scenario has one, :attr:`has_vehicle`)."""
         T = self.simulation.T
         c = self.controller
         plant = PlantUnit(self.fmu_params(), fmu=fmu)
@@ -500,14 +501,14 @@ class Scenario(_Strict):
         conns += [(f"sensor.{v}", f"controller.{v}") for v in pose]
         conns += [(f"controller.w{i}_cmd", f"plant.w{i}_cmd") for i in range(1, 5)]
         conns += [(f"disturbance.{v}", f"plant.{v}") for v in DisturbanceUnit.OUTPUTS]
-        if not self.has_vehicle:
+        if not (self.has_vehicle if vehicle is None else vehicle):
             conns += [(f"reference.{v}", f"controller.{v}") for v in ReferenceUnit.OUTPUTS]
             return [plant, sensor, reference, disturbance, controller], conns
         # the vehicle drives the reference and the controller's switches; it knows the
         # plant's position, yaw and velocity (an ideal estimate)
         flying = self.initial.z > 0
         r = self.reference
-        vehicle = VehicleUnit(
+        unit = VehicleUnit(
             self.params_store(), hover_thrust=c.mass * c.g, armed=flying,
             hold=(r.x, r.y, r.z, r.psi) if flying else None,
             modes=c.modes.model_dump(), manual=c.manual.model_dump(),
@@ -516,7 +517,7 @@ class Scenario(_Strict):
         controller.armed = flying
         conns += [(f"plant.{v}", f"vehicle.{v}") for v in VehicleUnit.INPUTS]
         conns += [(f"vehicle.{v}", f"controller.{v}") for v in VehicleUnit.CONTROL]
-        return [plant, sensor, vehicle, disturbance, controller], conns
+        return [plant, sensor, unit, disturbance, controller], conns
 
     def script_runner(self, T: Fraction):
         """script(master, k): apply the scenario's events at their communication points."""
