@@ -96,7 +96,7 @@ class ItemKind(Enum):
     WAYPOINT = "waypoint"  # fly there (and loiter, if the item says so)
     TAKEOFF = "takeoff"  # climb to z; x, y None: where the vehicle is
     LAND = "land"  # fly to x, y, then land there and disarm
-    SPEED = "speed"  # set the mission speed (no position): done once applied
+    SPEED = "speed"  # set the mission speed (None: no change; no position): done at once
 
 
 @dataclass(frozen=True)
@@ -120,9 +120,10 @@ class MissionItem:
 
     def problem(self) -> str | None:
         """Why the vehicle would refuse the item, or None."""
-        if self.kind is ItemKind.SPEED:
-            if self.speed is None or not (math.isfinite(self.speed) and self.speed > 0):
-                return "a speed item needs a positive speed"
+        if self.kind is ItemKind.SPEED:  # no speed: no change
+            if self.speed is not None and not (math.isfinite(self.speed)
+                                               and 0.01 <= self.speed <= 5.0):
+                return f"speed = {self.speed:g} is outside [0.01, 5]"
             return None
         for name in ("x", "y"):
             v = getattr(self, name)
@@ -331,6 +332,11 @@ class VehicleUnit:
     @property
     def psi(self) -> float:
         return self.inputs[3]
+
+    @property
+    def trajectory(self) -> Callable[[float], tuple]:
+        """What the navigator flies now: t -> (x, y, z, psi, vx, vy, vz)."""
+        return self._ref
 
     @property
     def reference(self) -> tuple:
@@ -706,7 +712,8 @@ class VehicleUnit:
             item = self.mission[self.mission_current]
             if item.kind is not ItemKind.SPEED:
                 break
-            self.mission_speed = item.speed
+            if item.speed is not None:
+                self.mission_speed = item.speed
             # an item without a position is done once applied: reached
             self._reached(self.mission_current)
             self.mission_current += 1

@@ -257,18 +257,19 @@ def test_mission_api_takeoff_item_speed_item_land_item_and_yaw(fmu_path):
     f = Flight(UP, fmu_path, stop_time=30.0)
     items = [MissionItem(None, None, 0.7, ItemKind.TAKEOFF, yaw=0.3),
              MissionItem(kind=ItemKind.SPEED, speed=0.6),
+             MissionItem(kind=ItemKind.SPEED),  # no change
              MissionItem(0.5, 0.0, 0.7),
              MissionItem(0.5, 0.0, 0.0, ItemKind.LAND)]
     f.at(4.0, "set_mission", items=items)
     f.at(4.0, "mission")
     f.run()
     d, v = f.d, f.vehicle
-    assert [s for s, _ in v.reached] == [0, 1, 2, 3]
-    k0, k1 = (f.k_of(t) for _, t in v.reached[:2])
-    assert k0 == k1  # a speed item is done as soon as it is applied
+    assert [s for s, _ in v.reached] == [0, 1, 2, 3, 4]
+    k0, k1, k2 = (f.k_of(t) for _, t in v.reached[:3])
+    assert k0 == k1 == k2  # a speed item is done as soon as it is applied
     assert d["z"][k0] == pytest.approx(0.7, abs=0.1)
     assert d["psi_ref"][k0 - 1] == 0.3  # the takeoff item's heading
-    k = k1 + 3
+    k = k2 + 3
     assert math.dist((d["x_ref"][k + 1], d["y_ref"][k + 1], d["z_ref"][k + 1]),
                      (d["x_ref"][k], d["y_ref"][k], d["z_ref"][k])) / T == \
         pytest.approx(0.6, rel=1e-6)
@@ -593,6 +594,8 @@ REFUSALS = [
      "Mission rejected: item 0: position out of range (more than 1000 m away)"),
     (0.2, "set_mission", {"items": [MissionItem(None, 0.0, 1.0)]},
      "Mission rejected: item 0: x is missing"),
+    (0.2, "set_mission", {"items": [MissionItem(kind=ItemKind.SPEED, speed=50.0)]},
+     "Mission rejected: item 0: speed = 50 is outside [0.01, 5]"),
     (0.2, "param", {"name": "NAV_RCL_ACT", "value": 4},
      "param rejected: NAV_RCL_ACT: 4 is outside [0, 3]"),
     (0.2, "param", {"name": "GF_ACTION", "value": 4},
