@@ -374,14 +374,18 @@ class VehicleUnit:
         self._pending.append(p)
         return p
 
+    @property
+    def pending(self) -> int:
+        """How many submitted commands wait for the next communication point."""
+        return len(self._pending)
+
     def _apply(self, p: Pending) -> None:
-        method = getattr(self, f"_cmd_{p.command}")
         try:
-            inspect.signature(method).bind(**p.args)
+            _SIGNATURES[p.command].bind(self, **p.args)
         except TypeError as e:  # wrong or missing arguments
             result = denied(f"{p.command}: {e}")
         else:
-            result = method(**p.args)
+            result = getattr(self, f"_cmd_{p.command}")(**p.args)
         p.result, p.t = result, self.t
         if p.command not in UNLOGGED:
             if len(self.log) < LOG_SIZE:
@@ -901,6 +905,7 @@ class VehicleUnit:
         }
 
 
+_SIGNATURES = {c: inspect.signature(getattr(VehicleUnit, f"_cmd_{c}")) for c in COMMANDS}
 _MODE_INDEX = {m: i for i, m in enumerate(FlightMode)}
 _LANDED_INDEX = {s: i for i, s in enumerate(LandedState)}
 
