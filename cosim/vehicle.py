@@ -59,6 +59,8 @@ ALT_REACHED = 0.05
 SETTLED_SPEED = 0.05
 #: How fast the vehicle descends to land at most [m/s]
 LAND_SPEED_MAX = 0.3
+#: Orbit radii [m]
+ORBIT_RADIUS = (0.1, 100.0)
 #: The command log keeps this many entries (the rest are counted)
 LOG_SIZE = 2000
 
@@ -76,13 +78,14 @@ class FlightMode(Enum):
     MISSION = "mission"
     RTL = "rtl"
     LAND = "land"
+    ORBIT = "orbit"
 
 
 #: Modes in which the joystick flies the axes that QC_MAN_* select
 MANUAL_MODES = frozenset({FlightMode.MANUAL, FlightMode.STABILIZED, FlightMode.ALTCTL})
 #: Modes the vehicle flies by itself (PX4's auto modes)
 AUTO_MODES = frozenset({FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.MISSION,
-                        FlightMode.RTL, FlightMode.LAND})
+                        FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT})
 
 
 class LandedState(Enum):
@@ -194,7 +197,7 @@ class Event:
 #: the joystick and heartbeats arrive many times a second and are not logged.
 COMMANDS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "goto", "mission", "mode",
             "set_mission", "clear_mission", "set_current", "setpoint", "manual_control",
-            "axes", "param", "speed", "heartbeat")
+            "axes", "param", "speed", "heartbeat", "orbit", "set_home")
 UNLOGGED = frozenset({"setpoint", "manual_control", "heartbeat"})
 
 
@@ -269,6 +272,7 @@ class VehicleUnit:
         self._loiter_until: float | None = None
         self._ground_since: float | None = None
         self._rtl_phase: str | None = None  # "climb", "return", "land"
+        self._orbit: tuple | None = None  # centre x, y, z, radius, rate, start angle
         self.stick = {"x": 0.0, "y": 0.0, "z": 500.0, "r": 0.0, "t": None}
         self._link_t: float | None = None  # the last ground station heartbeat
         self._link_lost = False
@@ -365,6 +369,10 @@ class VehicleUnit:
         - ``setpoint(x, y, z, psi=None)``: the offboard setpoint (offboard mode only);
         - ``manual_control(x, y, z, r)``: the joystick, -1000..1000 (z: throttle 0..1000);
         - ``axes(modes={}, manual={})``: section 4.1's switches, by axis;
+        - ``orbit(x=None, y=None, z=None, radius=1.0, speed=None, clockwise=True)``: fly
+          to the circle around (x, y) at height z (None: here), then round it at speed
+          (None: QC_MIS_SPEED), clockwise seen from above unless told otherwise;
+        - ``set_home(x=None, y=None)``: home (where a return lands) moves there (None: here);
         - ``param(name, value)``, ``speed(speed)``, ``heartbeat()`` (of a ground station).
         """
         if command not in COMMANDS:
@@ -510,6 +518,8 @@ class VehicleUnit:
             return self._cmd_rtl()
         if mode is FlightMode.HOLD:
             return self._cmd_hold()
+        if mode is FlightMode.ORBIT:
+            return self._cmd_orbit()
         self._set_mode(mode)
         return OK
 
@@ -608,6 +618,40 @@ class VehicleUnit:
         if reason:
             return denied(f"Speed denied: {reason}")
         self.mission_speed = None
+        return OK
+
+    def _cmd_orbit(self, x: float | None = None, y: float | None = None,
+                   z: float | None = None, radius: float = 1.0, speed: float | None = None,
+                   clockwise: bool = True) -> CommandResult:
+        if not all(v is None or math.isfinite(v) for v in (x, y, z, radius, speed)):
+            return denied("Orbit denied: not finite")
+        if not self.armed:
+            return denied("Orbit denied: not armed")
+        if self.landed is LandedState.ON_GROUND:
+            return denied("Orbit denied: landed")
+        if not ORBIT_RADIUS[0] <= radius <= ORBIT_RADIUS[1]:
+            return denied(f"Orbit denied: radius {radius:g} m outside "
+                          f"[{ORBIT_RADIUS[0]:g}, {ORBIT_RADIUS[1]:g}]")
+        if speed is not None and not 0.01 <= speed <= 5.0:
+            return denied(f"Orbit denied: speed {speed:g} m/s outside [0.01, 5]")
+        sx, sy, sz = self.position
+        cx, cy, cz = (sx if x is None else x), (sy if y is None else y), (sz if z is None else z)
+        if math.hypot(cx, cy) > MAX_RANGE or not 0.05 <= cz <= MAX_ALT:
+            return denied("Orbit denied: out of range")
+        self._set_mode(FlightMode.ORBIT)
+        v = self.params.values["QC_MIS_SPEED"] if speed is None else speed
+        angle = math.atan2(sy - cy, sx - cx) if math.hypot(sx - cx, sy - cy) > 1e-9 else 0.0
+        self._orbit = (cx, cy, cz, radius, -v / radius if clockwise else v / radius, angle)
+        self._leg((cx + radius * math.cos(angle), cy + radius * math.sin(angle), cz),
+                  self.params.values["QC_MIS_SPEED"], self.psi)
+        return OK
+
+    def _cmd_set_home(self, x: float | None = None, y: float | None = None) -> CommandResult:
+        sx, sy, _ = self.position
+        x, y = (sx if x is None else x), (sy if y is None else y)
+        if not (math.isfinite(x) and math.isfinite(y)) or math.hypot(x, y) > MAX_RANGE:
+            return denied("Set home denied: position not finite or out of range")
+        self.home = (x, y, 0.0)
         return OK
 
     def _cmd_heartbeat(self) -> CommandResult:
@@ -813,6 +857,11 @@ class VehicleUnit:
             self._mission_progress()
         elif self.mode is FlightMode.RTL:
             self._return_progress()
+        elif self.mode is FlightMode.ORBIT and self._target is not None:
+            if math.dist(self.position, self._target) <= self.params.values["QC_ACC_RAD"]:
+                cx, cy, cz, r, w, a = self._orbit  # on the circle: round it from here
+                self._ref = Circling(cx, cy, cz, r, w, t, a, self.psi)
+                self._target = None
         flying = self.armed and self.landed is not LandedState.ON_GROUND
         if flying:
             self._check_link(t)
@@ -903,6 +952,27 @@ class VehicleUnit:
             "commands": self.log, "commands_not_logged": self.log_dropped,
             "texts": self.texts,
         }
+
+
+@dataclass(frozen=True)
+class Circling:
+    """A horizontal circle at height z, angular rate w [rad/s] (positive: counter-clockwise
+    seen from above), at angle a0 at time t0: t -> (x, y, z, psi, vx, vy, vz)."""
+
+    cx: float
+    cy: float
+    z: float
+    r: float
+    w: float
+    t0: float
+    a0: float
+    psi: float
+
+    def __call__(self, t: float) -> tuple:
+        a = self.a0 + self.w * (t - self.t0)
+        c, s = math.cos(a), math.sin(a)
+        return (self.cx + self.r * c, self.cy + self.r * s, self.z, self.psi,
+                -self.r * self.w * s, self.r * self.w * c, 0.0)
 
 
 _SIGNATURES = {c: inspect.signature(getattr(VehicleUnit, f"_cmd_{c}")) for c in COMMANDS}

@@ -481,6 +481,39 @@ mode = "manual"
     assert f.pending[3].result.accepted and f.vehicle.armed
 
 
+@pytest.mark.parametrize("clockwise", [True, False])
+def test_orbit_flies_to_the_circle_then_rounds_it(clockwise, fmu_path):
+    f = Flight(UP, fmu_path, stop_time=30.0)
+    f.at(4.0, "orbit", x=0.5, y=0.0, radius=0.4, speed=0.1, clockwise=clockwise)
+    f.run()
+    d = f.d
+    assert f.mode_at(f.k_of(4.0)) is FlightMode.ORBIT and f.mode_at(-1) is FlightMode.ORBIT
+    # circling from the first point where the reference is on the circle and moves
+    ks = [k for k in range(len(d["time"])) if abs(math.hypot(
+        d["x_ref"][k] - 0.5, d["y_ref"][k]) - 0.4) < 1e-9 and d["time"][k] > 4.0]
+    k0 = next(k for k in ks if math.hypot(d["vx_ref"][k], d["y_ref"][k + 1] - d["y_ref"][k])
+              > 0)
+    assert ks[-1] == len(d["time"]) - 1 and len(ks) >= len(d["time"]) - k0 - 1
+    ang = [math.atan2(d["y_ref"][k], d["x_ref"][k] - 0.5) for k in range(k0, k0 + 20)]
+    rate = (math.remainder(ang[-1] - ang[0], 2 * math.pi)) / (19 * T)
+    assert rate == pytest.approx(-0.25 if clockwise else 0.25, rel=1e-6)  # speed / radius
+    assert d["z_ref"][-1] == d["z"][f.k_of(4.0)]  # the height it was at
+    # the vehicle follows it, with the law's lag on a curve (no acceleration fed forward:
+    # about 7 cm at 0.21 rad/s, scenarios/tracking.toml)
+    later = range(len(d["time"]) - 5 * 14, len(d["time"]))
+    assert max(abs(math.hypot(d["x"][k] - 0.5, d["y"][k]) - 0.4) for k in later) < 0.1
+
+
+def test_set_home_moves_where_a_return_lands(fmu_path):
+    f = Flight(UP, fmu_path, stop_time=30.0)
+    f.at(4.0, "set_home", x=0.6, y=-0.3)
+    f.at(4.5, "rtl")
+    f.run()
+    assert f.vehicle.home == (0.6, -0.3, 0.0)
+    assert not f.vehicle.armed and f.d["z"][-1] == 0.0
+    assert math.dist((f.d["x"][-1], f.d["y"][-1]), (0.6, -0.3)) < 0.05
+
+
 # ---- failsafes --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("action,mode,text", [(1, "stabilized", "Manual control lost: holding"),
@@ -609,11 +642,17 @@ REFUSALS = [
                                               "'hand'"),
     (0.2, "goto", {"x": 0.0}, "Reposition denied: not armed"),
     (0.2, "arm", {"now": True}, "arm: got an unexpected keyword argument 'now'"),
+    (0.2, "orbit", {"radius": 1.0}, "Orbit denied: not armed"),
     (4.0, "arm", {}, None),  # armed already: accepted, nothing to do
     (4.0, "rtl", {"force": True}, "rtl: got an unexpected keyword argument 'force'"),
     (4.0, "goto", {"x": 0.0, "y": 0.0, "z": 500.0}, "Reposition denied: out of range"),
     (4.0, "goto", {"x": math.nan, "y": 0.0, "z": 1.0}, "Reposition denied: position not finite"),
     (4.0, "disarm", {}, "Disarming denied: in the air"),
+    (4.0, "orbit", {"radius": 500.0}, "Orbit denied: radius 500 m outside [0.1, 100]"),
+    (4.0, "orbit", {"x": math.nan}, "Orbit denied: not finite"),
+    (4.0, "orbit", {"speed": 9.0}, "Orbit denied: speed 9 m/s outside [0.01, 5]"),
+    (4.0, "orbit", {"x": 5000.0}, "Orbit denied: out of range"),
+    (4.0, "set_home", {"x": math.inf}, "Set home denied: position not finite or out of range"),
 ]
 
 
