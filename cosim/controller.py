@@ -313,7 +313,6 @@ class ControllerUnit:
     def __init__(self, gains: Gains, model: Model, T: float,
                  modes: dict[str, str] | None = None, manual: ManualInputs | None = None,
                  name: str = "controller", min_tilt_cos: float = 0.5, armed: bool = True):
-        gains.check()
         self.gains, self.model, self.T = gains, model, T
         self.name, self.min_tilt_cos = name, min_tilt_cos
         self.inputs = [0.0] * len(self.INPUTS)
@@ -324,6 +323,12 @@ class ControllerUnit:
         for axis in AXES:
             self.inputs[_MANUAL[axis]] = float(getattr(manual, axis))
         self.armed = armed
+        self.__post_init__()
+
+    def __post_init__(self) -> None:
+        """After the arguments are in place (as a dataclass would call it): the gains'
+        check, the memory of (67) and of the saturation chains."""
+        self.gains.check()
         self._prev: list[float] | None = None
         self._chain_t = [0.0] * 7
         self._chain_p = [0.0] * 7
