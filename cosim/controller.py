@@ -82,6 +82,10 @@ class Model:
     w_min: float = 0.0
     w_max: float = 1000.0
 
+    def __post_init__(self):
+        if self.b == 0:  # allocate() divides by b / k: without a reaction couple, (7), no
+            raise ValueError("b = 0: the motors could not make a yaw moment")  # speeds do
+
 
 def sat(s: float, M: float) -> float:
     """The saturation sigma_i of figure 3: linear in [-M, M], constant outside."""

@@ -7,12 +7,21 @@ See ``docs/scenarios.md`` for every key.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from quadcosim.fmu.variables import REALS as FMU_REALS
 
@@ -35,6 +44,22 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Mode = Literal["auto", "manual"]
+
+#: Bounds checked before a TOML text is parsed (the parser recurses on nesting, refuses
+#: integers of more than 4300 digits with a ValueError, and is slow on very long dotted
+#: keys): the size of a file, the nesting of tables and arrays, the parts of a dotted key,
+#: and the length of one bare key or value.
+MAX_TOML_BYTES = 1 << 20
+MAX_NESTING = 32
+MAX_KEY_PARTS = 32
+MAX_WORD = 256
+#: The longest run: communication steps (at T = 1/14 s, 19.8 h of simulated time;
+#: results.csv takes about 1 kB a step, and the summary keeps every column in memory) and
+#: RK4 steps of the plant (steps x substeps).
+MAX_STEPS = 1_000_000
+MAX_SOLVER_STEPS = 1_000_000_000
+#: A scenario's name names its output folder (results/NAME), its reports and files.
+MAX_NAME = 100
 
 
 class ScenarioError(ValueError):
@@ -62,6 +87,8 @@ class Simulation(_Strict):
             raise ValueError(f"a step in seconds, like 0.05 or \"1/14\" ({e})") from None
         if f <= 0:
             raise ValueError("the step must be positive")
+        if f < Fraction(1, 10**9):
+            raise ValueError("the step must be at least 1e-9 s")
         return str(f)
 
     @property
@@ -239,6 +266,15 @@ class ControllerSection(_Strict):
     modes: ModesSection = ModesSection()
     manual: ManualSection = ManualSection()
 
+    @field_validator("b")
+    @classmethod
+    def _yaw_couple(cls, v):
+        if v == 0:
+            raise ValueError("b = 0 gives the model no reaction couple, (7): no motor speeds "
+                             "would make a yaw moment, so the allocation cannot invert it; "
+                             "give the model a b > 0 (the plant's [plant] b may be 0)")
+        return v
+
     @model_validator(mode="after")
     def _motor_limits(self):
         if self.w_min > self.w_max:
@@ -299,8 +335,24 @@ class Expect(_Strict):
     completes: bool = True  # the run ends without a unit failing
 
 
+_UNSAFE_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
+
+
+def check_name(v: str) -> str:
+    """A name that is safe as one folder or file name (results/NAME)."""
+    if not v or len(v) > MAX_NAME or v in (".", "..") or _UNSAFE_NAME.search(v):
+        raise ValueError(f"the name of the output folder (results/NAME) and of the reports "
+                         f"must be 1 to {MAX_NAME} characters, without '/', '\\' or control "
+                         f"characters, and not '.' or '..'")
+    return v
+
+
+#: A name that names an output folder.
+FolderName = Annotated[str, AfterValidator(check_name)]
+
+
 class Scenario(_Strict):
-    name: str = ""
+    name: FolderName = ""
     description: str = ""
     simulation: Simulation = Simulation()
     initial: Initial = Initial()
@@ -399,15 +451,164 @@ def _set_dotted(d: dict, key: str, value: Any) -> None:
 
 def parse_assignment(text: str) -> tuple[str, Any]:
     """'controller.a_z1=2.5' -> ('controller.a_z1', 2.5); values are TOML (strings may be
-    bare)."""
+    bare), bounded as files are (see :func:`toml_problem`)."""
     key, sep, raw = text.partition("=")
-    if not sep or not key.strip():
-        raise ScenarioError([f"--set {text!r}: expected KEY=VALUE, e.g. controller.a_z1=2.5"])
+    key, raw = key.strip(), raw.strip()
+    if not sep or not key:
+        raise ScenarioError([f"--set {text[:80]!r}: expected KEY=VALUE, e.g. "
+                             "controller.a_z1=2.5"])
+    if key.count(".") >= MAX_KEY_PARTS or len(key) > MAX_WORD:
+        raise ScenarioError([f"--set {key[:40]}...: a key of more than {MAX_KEY_PARTS} parts "
+                             f"or {MAX_WORD} characters"])
+    problem = toml_problem(raw)
+    if problem:
+        raise ScenarioError([f"--set {key}: {problem}"])
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.strip(), value
+        value = raw
+    except (ValueError, RecursionError) as e:  # what toml_problem does not foresee
+        raise ScenarioError([f"--set {key}: cannot be parsed: {type(e).__name__}"]) from None
+    return key, value
+
+
+_SPECIAL = re.compile(r"[\"'#\[\]{}=,\n.]")
+_LONG_WORD = re.compile(r"[^\s\"'#\[\]{}=,.]" + f"{{{MAX_WORD + 1},}}")
+
+
+def _escaped(text: str, j: int) -> bool:
+    n = 0
+    while j - n - 1 >= 0 and text[j - n - 1] == "\\":
+        n += 1
+    return n % 2 == 1
+
+
+def _string_end(text: str, i: int) -> int:
+    """The index after the string that starts at i, or -1 if it does not end."""
+    q = text[i]
+    if text.startswith(q * 3, i):  # multi-line
+        j = i + 3
+        while True:
+            j = text.find(q * 3, j)
+            if j < 0:
+                return -1
+            if q == '"' and _escaped(text, j):
+                j += 1
+                continue
+            j += 3
+            for _ in range(2):  # up to two quotes of the content before the delimiter
+                if text.startswith(q, j):
+                    j += 1
+            return j
+    j = i + 1
+    while True:
+        k = text.find(q, j)
+        nl = text.find("\n", j, k if k >= 0 else len(text))
+        if k < 0 or nl >= 0:
+            return -1
+        if q == '"' and _escaped(text, k):
+            j = k + 1
+            continue
+        return k + 1
+
+
+def toml_problem(text: str) -> str | None:
+    """What makes a TOML text unsafe to hand to the parser, or None: more than
+    MAX_TOML_BYTES characters, tables and arrays nested deeper than MAX_NESTING, a dotted
+    key of more than MAX_KEY_PARTS parts, a bare key or value (such as an integer) longer
+    than MAX_WORD characters. Strings and comments are skipped; what is not TOML is left
+    to the parser to report."""
+    if len(text) > MAX_TOML_BYTES:
+        return f"more than {MAX_TOML_BYTES:,} characters"
+
+    def at(pos):
+        return f"line {text.count(chr(10), 0, pos) + 1}"
+
+    depth = dots = 0
+    i, n = 0, len(text)
+    while True:
+        m = _SPECIAL.search(text, i)
+        end = m.start() if m else n
+        w = _LONG_WORD.search(text, i, end)
+        if w:
+            return (f"a bare key or value longer than {MAX_WORD} characters, at {at(w.start())} "
+                    f"({w.group()[:20]}...)")
+        if m is None:
+            return None
+        c, i = m.group(), m.end()
+        if c in "\"'":
+            i = _string_end(text, m.start())
+            if i < 0:
+                return None  # not TOML: the parser says where
+        elif c == "#":
+            i = text.find("\n", i)
+            if i < 0:
+                return None
+        elif c in "[{":
+            depth += 1
+            if depth > MAX_NESTING:
+                return f"tables or arrays nested deeper than {MAX_NESTING}, at {at(m.start())}"
+        elif c in "]}":
+            depth = max(depth - 1, 0)
+        elif c == ".":
+            dots += 1
+            if dots >= MAX_KEY_PARTS:
+                return f"a dotted key of more than {MAX_KEY_PARTS} parts, at {at(m.start())}"
+        else:  # = , newline
+            dots = 0
+
+
+def parse_toml(text: str, source: str) -> dict:
+    """tomllib.loads, bounded by :func:`toml_problem` first; every problem is one
+    ScenarioError line that names ``source``."""
+    problem = toml_problem(text)
+    if problem:
+        raise ScenarioError([f"{source}: {problem}"])
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError([f"{source}: not valid TOML: {e}"]) from None
+    except (ValueError, RecursionError, MemoryError) as e:  # what the bounds do not foresee
+        raise ScenarioError([f"{source}: cannot be parsed: {type(e).__name__}"]) from None
+
+
+def read_text(path: str | Path) -> str:
+    """A file's text (UTF-8, at most MAX_TOML_BYTES), or ScenarioError in one line."""
+    source = str(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_TOML_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError([f"{source}: no such file"]) from None
+    except IsADirectoryError:
+        raise ScenarioError([f"{source}: is a folder, not a scenario file"]) from None
+    except OSError as e:
+        raise ScenarioError([f"{source}: cannot be read: {e.strerror or e}"]) from None
+    except ValueError as e:  # a NUL in the path
+        raise ScenarioError([f"{source!r}: cannot be read: {e}"]) from None
+    if len(data) > MAX_TOML_BYTES:
+        raise ScenarioError([f"{source}: larger than {MAX_TOML_BYTES:,} bytes"])
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start})"]) \
+            from None
+
+
+def read_toml(path: str | Path, error: type[ScenarioError] = ScenarioError) -> dict:
+    """A TOML file, read and parsed within the bounds of :func:`toml_problem`; problems
+    raise ``error`` (a ScenarioError), one line each."""
+    try:
+        return parse_toml(read_text(path), str(path))
+    except ScenarioError as e:
+        if error is ScenarioError:
+            raise
+        raise error(e.lines) from None
+
+
+def _short(value: Any, n: int = 80) -> str:
+    r = repr(value)
+    return r if len(r) <= n else r[:n - 3] + "..."
 
 
 def _format_errors(source: str, e: ValidationError) -> list[str]:
@@ -418,6 +619,8 @@ def _format_errors(source: str, e: ValidationError) -> list[str]:
         loc = [p for p in loc if p not in ("hold", "waypoints", "line", "circle")
                or p == loc[-1]]
         key = ".".join(loc) if loc else "(top level)"
+        if len(key) > 100:
+            key = key[:97] + "..."
         msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
         if err["type"] == "extra_forbidden":
@@ -425,7 +628,7 @@ def _format_errors(source: str, e: ValidationError) -> list[str]:
         elif err["type"] == "missing":
             lines.append(f"{source}: missing key '{key}'")
         else:
-            shown = "" if isinstance(got, dict | list) else f" (got {got!r})"
+            shown = "" if isinstance(got, dict | list) else f" (got {_short(got)})"
             lines.append(f"{source}: key '{key}': {msg}{shown}")
     return lines
 
@@ -434,29 +637,14 @@ def load(path: str | Path, overrides: list[str] | None = None,
          stop_time: float | None = None) -> Scenario:
     """Read and validate a scenario file; ScenarioError lists every problem, one a line."""
     path = Path(path)
-    source = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError([f"{source}: no such file"]) from None
-    except IsADirectoryError:
-        raise ScenarioError([f"{source}: is a folder, not a scenario file"]) from None
-    except OSError as e:
-        raise ScenarioError([f"{source}: cannot be read: {e.strerror or e}"]) from None
-    except UnicodeDecodeError as e:
-        raise ScenarioError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start})"]) \
-            from None
-    return loads(text, source, overrides, stop_time=stop_time, name=path.stem)
+    return loads(read_text(path), str(path), overrides, stop_time=stop_time, name=path.stem)
 
 
 def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = None, *,
           stop_time: float | None = None, name: str | None = None) -> Scenario:
     """Validate a scenario given as TOML text (``source`` names it in the errors; ``name``
     is used when the text has none)."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError([f"{source}: not valid TOML: {e}"]) from None
+    data = parse_toml(text, source)
     for assignment in overrides or ():
         _set_dotted(data, *parse_assignment(assignment))
     if stop_time is not None:
@@ -470,7 +658,21 @@ def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = N
     if problems:
         raise ScenarioError([f"{source}: key 'controller.{key}': {msg}"
                              for key, msg in problems])
+    sim = scenario.simulation
+    n = sim.n_steps
+    if n > MAX_STEPS:
+        many = f"{n:.3g}" if n.bit_length() < 1000 else \
+            f"about 10^{int(n.bit_length() * math.log10(2))}"
+        raise ScenarioError([f"{source}: key 'simulation.stop_time': {sim.stop_time:g} s is "
+                             f"{many} steps of {sim.step} s; at most {MAX_STEPS:,} steps "
+                             f"({float(MAX_STEPS * sim.T):.6g} s) in one run"])
+    work = n * scenario.plant.substeps
+    if work > MAX_SOLVER_STEPS:
+        raise ScenarioError([f"{source}: key 'plant.substeps': {n:,} "
+                             f"steps of {scenario.plant.substeps:,} substeps are {work:.3g} "
+                             f"RK4 steps, more than {MAX_SOLVER_STEPS:.0e} in one run"])
     return scenario
 
 
-__all__ = ["AXES", "Scenario", "ScenarioError", "load", "loads", "parse_assignment"]
+__all__ = ["AXES", "Scenario", "ScenarioError", "check_name", "load", "loads",
+           "parse_assignment", "parse_toml", "read_toml"]

@@ -36,7 +36,6 @@ import shlex
 import signal
 import sys
 import time
-import tomllib
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,7 +45,15 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
-from .scenario import _FMU_START, ScenarioError, _format_errors, _Strict, loads
+from .scenario import (
+    _FMU_START,
+    FolderName,
+    ScenarioError,
+    _format_errors,
+    _Strict,
+    loads,
+    read_toml,
+)
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 _GRID = ("values", "linspace")
@@ -153,7 +160,7 @@ class SweepExpect(_Strict):
 
 
 class Spec(_Strict):
-    name: str = ""
+    name: FolderName = ""
     description: str = ""
     scenario: str  # the base scenario, relative to the spec file
     seed: Annotated[int, Field(ge=0)] = 0
@@ -201,8 +208,8 @@ def _is_axis(d: dict) -> bool:
 def is_sweep_spec(path: str | Path) -> bool:
     """Whether a TOML file is a sweep spec (it has an ``[axes]`` table), not a scenario."""
     try:
-        return "axes" in tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return "axes" in read_toml(path)
+    except ScenarioError:
         return False
 
 
@@ -304,14 +311,7 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
     """Read and validate a sweep spec and plan its runs (SpecError lists the problems)."""
     path = Path(path)
     source = str(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SpecError([f"{source}: no such file"]) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise SpecError([f"{source}: cannot be read: {e}"]) from None
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError([f"{source}: not valid TOML: {e}"]) from None
+    data = read_toml(path, SpecError)
     if isinstance(data.get("axes"), dict):
         data["axes"] = _flatten(data["axes"], source, "axes", leaf=_is_axis)
     if isinstance(data.get("set"), dict):

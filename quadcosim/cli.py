@@ -3,7 +3,227 @@
 from __future__ import annotations
 
 import argparse
+import math
+import os
+import re
+import signal
 import sys
+import threading
+
+#: --realtime: from a hundred times slower than real time (a stop, which takes effect at
+#: the next communication point, then takes up to 100 T of wall-clock time) to 10^6 faster.
+MIN_REALTIME, MAX_REALTIME = 0.01, 1e6
+#: --workers: at most this many local processes per core.
+WORKERS_PER_CORE = 4
+#: --signing-key: the longest key file read.
+MAX_KEY_FILE = 4096
+#: --mavlink: the pymavlink connection strings the bridge is given (a host and a port).
+MAVLINK_SCHEMES = ("udpin", "udpout", "udp", "udpbcast", "tcp", "tcpin")
+_HOST = re.compile(r"[A-Za-z0-9]([A-Za-z0-9.-]{0,252})?")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with every error as one line (and exit 2)."""
+
+    def error(self, message):
+        m = re.match(r"argument ([^:]+): (.*)", message, re.S)
+        if m and m[2].startswith(tuple(m[1].split("/"))):  # the message names the flag
+            message = m[2]
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _fail(message: str):
+    return argparse.ArgumentTypeError(message)
+
+
+def _float(flag: str, text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise _fail(f"{flag} {text!r}: not a number") from None
+    if not math.isfinite(v):
+        raise _fail(f"{flag} {text}: must be a finite number")
+    return v
+
+
+def _int(flag: str, text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise _fail(f"{flag} {text[:40]!r}: not an integer") from None
+
+
+def _positive(flag: str, lo: float = 0.0, hi: float = math.inf):
+    """A finite number > 0 (and within [lo, hi])."""
+    def parse(text: str) -> float:
+        v = _float(flag, text)
+        if not v > 0:
+            raise _fail(f"{flag} {text}: must be > 0")
+        if not lo <= v <= hi:
+            raise _fail(f"{flag} {text}: must be from {lo:g} to {hi:g}")
+        return v
+    return parse
+
+
+def mavlink_url(text: str) -> str:
+    """A --mavlink URL: SCHEME:HOST:PORT with SCHEME one of MAVLINK_SCHEMES (udpin binds
+    HOST:PORT and answers whoever sends; udpout sends to HOST:PORT; tcp connects to a
+    server; tcpin listens); SCHEME://HOST:PORT (MAVSDK's spelling) is read the same."""
+    scheme, sep, rest = text.partition(":")
+    rest = rest.removeprefix("//")
+    host, sep2, port = rest.rpartition(":")
+    if scheme not in MAVLINK_SCHEMES or not sep or not sep2:
+        raise _fail(f"--mavlink {text[:80]!r}: expected SCHEME:HOST:PORT with SCHEME one of "
+                    f"{', '.join(MAVLINK_SCHEMES)}, e.g. udpout:127.0.0.1:14550")
+    if not _HOST.fullmatch(host):
+        raise _fail(f"--mavlink {text[:80]!r}: {host[:80]!r} is not a host name or an IPv4 "
+                    "address")
+    if not (port.isascii() and port.isdigit() and len(port) <= 5 and 1 <= int(port) <= 65535):
+        raise _fail(f"--mavlink {text[:80]!r}: the port must be a number from 1 to 65535")
+    return f"{scheme}:{host}:{int(port)}"
+
+
+def _home(text: str):
+    from quadcosim.mavlink_bridge.serve import parse_home
+
+    try:
+        return parse_home(text)
+    except ValueError as e:
+        msg = str(e)
+        raise _fail(msg if msg.startswith("--home") else
+                    f"--home {text[:80]!r}: expected LAT,LON,ALT (degrees, degrees, metres)") \
+            from None
+
+
+def _signing_key(text: str) -> bytes:
+    """The file's 32 bytes, or the SHA-256 of its (stripped) text."""
+    import hashlib
+
+    try:
+        with open(text, "rb") as f:
+            raw = f.read(MAX_KEY_FILE + 1)
+    except (OSError, ValueError) as e:
+        raise _fail(f"--signing-key {text!r}: {getattr(e, 'strerror', None) or e}") from None
+    if len(raw) > MAX_KEY_FILE:
+        raise _fail(f"--signing-key {text!r}: longer than {MAX_KEY_FILE} bytes")
+    raw = raw.strip()
+    if not raw:
+        raise _fail(f"--signing-key {text!r}: the file is empty")
+    return raw if len(raw) == 32 else hashlib.sha256(raw).digest()
+
+
+def _path(flag: str, folder: bool | None = None):
+    """A path to write: not empty, no NUL; a folder (True) or a file (False) if it exists."""
+    def parse(text: str) -> str:
+        if not text or "\0" in text:
+            raise _fail(f"{flag} {text!r}: not a path")
+        if folder is True and os.path.exists(text) and not os.path.isdir(text):
+            raise _fail(f"{flag} {text}: is a file, not a folder")
+        if folder is False and os.path.isdir(text):
+            raise _fail(f"{flag} {text}: is a folder, not a file")
+        return text
+    return parse
+
+
+def _assignment(text: str) -> str:
+    from quadcosim.cosim.scenario import ScenarioError, parse_assignment
+
+    try:
+        parse_assignment(text)
+    except ScenarioError as e:
+        raise _fail(e.lines[0]) from None
+    return text
+
+
+def _workers(text: str) -> int:
+    n = _int("--workers", text)
+    most = WORKERS_PER_CORE * (os.cpu_count() or 1)
+    if n < 1:
+        raise _fail(f"--workers must be >= 1 (got {n})")
+    if n > most:
+        raise _fail(f"--workers {n}: at most {most} ({WORKERS_PER_CORE} per core)")
+    return n
+
+
+def _seed(text: str) -> int:
+    n = _int("--seed", text)
+    if n < 0:
+        raise _fail(f"--seed {n}: must be >= 0")
+    return n
+
+
+def _samples(text: str) -> int:
+    from quadcosim.cosim.sweep import MAX_RUNS
+
+    n = _int("--samples", text)
+    if not 1 <= n <= MAX_RUNS:
+        raise _fail(f"--samples {n}: must be from 1 to {MAX_RUNS:,} (it replaces the spec's "
+                    "key 'samples')")
+    return n
+
+
+def _scheduler(text: str) -> str:
+    m = re.fullmatch(r"(?:([a-z]+)://)?([^:/\s]+):(\d{1,5})", text)
+    if not m or not 1 <= int(m[3]) <= 65535:
+        raise _fail(f"--scheduler {text[:80]}: expected a Dask scheduler's address, "
+                    "[tcp://]HOST:PORT, e.g. tcp://127.0.0.1:8786")
+    return text
+
+
+def _pole(text: str) -> float:
+    v = _float("--poles", text)
+    if not v < 0:
+        raise _fail(f"--poles {text}: a pole of a stable loop is negative")
+    return v
+
+
+class _StopOnSignals:
+    """SIGINT and SIGTERM during ``quadcosim run``: the run stops at its next communication
+    point (or at its first, if the signal came during the set-up) and ends as any run
+    does, results.csv, summary.json and the figures written. An observer of the run."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.received: list[int] = []
+        self.master = None
+        self.old: dict = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self.old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, h in self.old.items():
+            signal.signal(sig, h)
+
+    def _handle(self, signum, _frame):
+        self.received.append(signum)
+        if self.master is not None:
+            self.master.request_stop(f"stopped by {signal.Signals(signum).name}")
+
+    def on_start(self, master) -> None:
+        self.master = master
+        if self.received:
+            master.request_stop(f"stopped by {signal.Signals(self.received[0]).name}")
+
+    def on_step(self, master, k, t) -> None: ...
+
+    def on_stop(self, master, result) -> None:
+        self.master = None  # from here a signal is only noted: the files are being written
+
+
+class _Signalled(BaseException):
+    """A stop signal outside a run's own handling (set-up, FMU build)."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+
+
+def _raise_signalled(signum, _frame):
+    raise _Signalled(signum)
 
 
 def _fmu_build(args: argparse.Namespace) -> int:
@@ -14,6 +234,10 @@ def _fmu_build(args: argparse.Namespace) -> int:
     except BuildError as e:
         print(f"quadcosim fmu build: {e}", file=sys.stderr)
         return 1
+    except OSError as e:
+        print(f"quadcosim fmu build: cannot write {e.filename or args.output}: "
+              f"{e.strerror or e}", file=sys.stderr)
+        return 2
     print(path)
     return 0
 
@@ -42,25 +266,55 @@ def _load(path, args):
         return None
 
 
+def _make_folder(out: str) -> bool:
+    from pathlib import Path
+
+    try:
+        Path(out).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        print(f"quadcosim: cannot create the output folder {out}: {e.strerror or e}",
+              file=sys.stderr)
+        return False
+    return True
+
+
+def _os_error(e: OSError, urls: list[str], opened: int | None = None) -> str:
+    """One line for an OSError of a run: a file that could not be written, or a --mavlink
+    link that could not be opened (the first ``opened`` of ``urls`` were)."""
+    if e.filename:
+        return f"cannot write {e.filename}: {e.strerror or e}"
+    which = urls[opened] if opened is not None and opened < len(urls) else " or ".join(urls)
+    return f"--mavlink {which}: cannot be opened: {e.strerror or e}"
+
+
 def _run(args: argparse.Namespace) -> int:
     from quadcosim.cosim.run import run_scenario
 
     scenario = _load(args.scenario, args)
     if scenario is None:
         return 2
-    out = args.out or f"results/{scenario.name}"
+    out = args.out or f"results/{scenario.name}"  # a name is one safe folder name
+    if not _make_folder(out):
+        return 2
     realtime = args.realtime
-    observers = []
+    observers, bridge = [], None
     if args.mavlink:
         from pathlib import Path
 
         from quadcosim.mavlink_bridge.bridge import MavlinkBridge
 
-        observers.append(MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog",
-                                       armed=True, take_reference=False))
-    output = run_scenario(scenario, out, realtime=realtime,
-                          progress=False if args.no_progress else None,
-                          figures=not args.no_figures, observers=observers)
+        bridge = MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog",
+                               armed=True, take_reference=False)
+        observers.append(bridge)
+    try:
+        with _StopOnSignals() as stop:
+            output = run_scenario(scenario, out, realtime=realtime,
+                                  progress=False if args.no_progress else None,
+                                  figures=not args.no_figures, observers=[stop, *observers])
+    except OSError as e:
+        print(f"quadcosim: {_os_error(e, args.mavlink or [], bridge and len(bridge.links))}",
+              file=sys.stderr)
+        return 1
     r, s = output.result, output.summary
     print(f"{scenario.name}: {r.status} at t = {r.t_end:.3f} s ({r.steps} steps, "
           f"{r.wall_time:.2f} s wall, real-time factor {r.realtime_factor:.1f}"
@@ -72,36 +326,33 @@ def _run(args: argparse.Namespace) -> int:
           f"| final error {s['final_error']:.3g} m" if s["final_error"] is not None else "")
     for f in output.files:
         print(f"  wrote {f}")
+    if stop.received:
+        sig = stop.received[0]
+        print(f"quadcosim: stopped by {signal.Signals(sig).name} at t = {r.t_end:.3f} s; "
+              "the files above hold the run up to there", file=sys.stderr)
+        return 128 + sig
     return {"completed": 0, "failed": 1}.get(r.status, 130)
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from quadcosim.mavlink_bridge.serve import DEFAULT_URLS, parse_home, serve_scenario
+    from quadcosim.mavlink_bridge.serve import DEFAULT_HOME, DEFAULT_URLS, serve_scenario
 
     scenario = _load(args.scenario, args)
     if scenario is None:
         return 2
-    try:
-        home = parse_home(args.home)
-    except ValueError as e:
-        print(f"quadcosim: {e}", file=sys.stderr)
-        return 2
-    key = None
-    if args.signing_key:
-        import hashlib
-
-        try:
-            raw = open(args.signing_key, "rb").read().strip()
-        except OSError as e:
-            print(f"quadcosim: --signing-key: {e}", file=sys.stderr)
-            return 2
-        key = raw if len(raw) == 32 else hashlib.sha256(raw).digest()
     urls = args.mavlink or DEFAULT_URLS
     out = args.out or f"results/{scenario.name}-serve"
+    if not _make_folder(out):
+        return 2
     print(f"serving {scenario.name} on {', '.join(urls)} (Ctrl-C to stop)", flush=True)
-    result, _bridge = serve_scenario(
-        scenario, urls, home=home, autopilot=args.autopilot, out_dir=out,
-        realtime=args.realtime, signing_key=key, stop_after=args.duration)
+    try:
+        result, _bridge = serve_scenario(
+            scenario, urls, home=args.home or DEFAULT_HOME, autopilot=args.autopilot,
+            out_dir=out, realtime=args.realtime, signing_key=args.signing_key,
+            stop_after=args.duration)
+    except OSError as e:
+        print(f"quadcosim: {_os_error(e, urls)}", file=sys.stderr)
+        return 1
     print(f"stopped at t = {result.t_end:.2f} s: {result.reason or result.status}; "
           f"real-time factor {result.realtime_factor:.3f}, "
           f"{result.deadline_misses} deadline misses; results in {out}")
@@ -132,6 +383,8 @@ def _verify(args: argparse.Namespace) -> int:
             bad = True
         else:
             scenarios.append(s)
+    if args.out and not _make_folder(args.out):
+        return 2
     if not paths:
         print("quadcosim: verify: no scenario files in " + ", ".join(args.scenarios),
               file=sys.stderr)
@@ -151,10 +404,15 @@ def _verify(args: argparse.Namespace) -> int:
         found = evaluate(s, output.summary)
         checks += found
         print(format_table(found) if found else f"----  {s.name}  (no [expect] criteria)")
-    if args.junit:
-        write_junit(args.junit, checks, times)
     failed = sum(not c.passed for c in checks)
     print(f"{len(checks) - failed} passed, {failed} failed")
+    if args.junit:
+        try:
+            write_junit(args.junit, checks, times)
+        except OSError as e:
+            print(f"quadcosim: --junit {args.junit}: cannot write: {e.strerror or e}",
+                  file=sys.stderr)
+            return 2
     return 1 if failed else 0
 
 
@@ -167,9 +425,6 @@ def _sweep(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
-    if args.workers is not None and args.workers < 1:
-        print("quadcosim: sweep: --workers must be >= 1", file=sys.stderr)
-        return 2
     if args.workers is not None and args.scheduler:
         print("quadcosim: sweep: --workers is for the local pool; a --scheduler's cluster "
               "has its own workers", file=sys.stderr)
@@ -244,23 +499,28 @@ def _analyze(args: argparse.Namespace) -> int:
           + ", ".join(f"{k} = {v:.4g}" for k, v in placed.items())
           + "   (scenario: " + ", ".join(f"{k} = {gains[k]:.4g}" for k in placed) + ")")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"scenario": scenario.name, "report": rep, "pole_placement": placed},
-                      f, indent=2)
+        try:
+            with open(args.json, "w") as f:
+                json.dump({"scenario": scenario.name, "report": rep,
+                           "pole_placement": placed}, f, indent=2)
+        except OSError as e:
+            print(f"quadcosim: --json {args.json}: cannot write: {e.strerror or e}",
+                  file=sys.stderr)
+            return 2
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from quadcosim import __version__
 
-    p = argparse.ArgumentParser(prog="quadcosim", description=__doc__)
+    p = _Parser(prog="quadcosim", description=__doc__)
     p.add_argument("--version", action="version", version=f"quadcosim {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     fmu = sub.add_parser("fmu", help="build or describe the plant FMU")
     fsub = fmu.add_subparsers(dest="fmu_command", required=True, metavar="ACTION")
     b = fsub.add_parser("build", help="build Quadrotor.fmu (cached by source hash)")
-    b.add_argument("-o", "--output", metavar="PATH",
+    b.add_argument("-o", "--output", metavar="PATH", type=_path("--output"),
                    help="write the .fmu here (a file or a folder); default: print the "
                         "cached FMU's path")
     b.add_argument("--sources-only", action="store_true",
@@ -272,61 +532,75 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="run a scenario: results.csv, summary.json, figures")
     r.add_argument("scenario", help="a scenario file (TOML), e.g. scenarios/hover.toml")
-    r.add_argument("--out", metavar="DIR", help="output folder (default results/NAME)")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+    r.add_argument("--out", metavar="DIR", type=_path("--out", folder=True),
+                   help="output folder (default results/NAME)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE", type=_assignment,
                    help="override a scenario key, e.g. --set controller.a_z1=3 (repeatable)")
-    r.add_argument("--stop-time", type=float, metavar="S", help="override the stop time")
-    r.add_argument("--realtime", nargs="?", type=float, const=1.0, metavar="FACTOR",
-                   help="pace to wall-clock time (times FACTOR, default 1)")
+    r.add_argument("--stop-time", type=_positive("--stop-time"), metavar="S",
+                   help="override the stop time")
+    r.add_argument("--realtime", nargs="?", type=_positive("--realtime", MIN_REALTIME,
+                                                           MAX_REALTIME),
+                   const=1.0, metavar="FACTOR",
+                   help=f"pace to wall-clock time (times FACTOR, default 1; {MIN_REALTIME:g} "
+                        f"to {MAX_REALTIME:g})")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="skip fig4.png and fig5.png")
-    r.add_argument("--mavlink", action="append", metavar="URL",
-                   help="also stream the run on MAVLink (pymavlink connection string, "
-                        "e.g. udpout:127.0.0.1:14550; repeatable)")
+    r.add_argument("--mavlink", action="append", metavar="URL", type=mavlink_url,
+                   help="also stream the run on MAVLink: SCHEME:HOST:PORT, SCHEME one of "
+                        f"{', '.join(MAVLINK_SCHEMES)}, e.g. udpout:127.0.0.1:14550 "
+                        "(repeatable)")
     r.set_defaults(func=_run)
 
     sv = sub.add_parser("serve", help="the scenario's vehicle live on MAVLink, in real time, "
                                       "until Ctrl-C")
     sv.add_argument("scenario", help="a scenario file (TOML)")
-    sv.add_argument("--mavlink", action="append", metavar="URL",
-                    help="pymavlink connection string (repeatable); default "
+    sv.add_argument("--mavlink", action="append", metavar="URL", type=mavlink_url,
+                    help="SCHEME:HOST:PORT, SCHEME one of "
+                         f"{', '.join(MAVLINK_SCHEMES)} (repeatable); default "
                          "udpout:127.0.0.1:14550 (where QGroundControl listens)")
-    sv.add_argument("--home", metavar="LAT,LON,ALT", help="home position (default "
-                    "49.4017,2.7956,0)")
+    sv.add_argument("--home", metavar="LAT,LON,ALT", type=_home,
+                    help="home position (default 49.4017,2.7956,0)")
     sv.add_argument("--autopilot", choices=("px4", "generic"), default="px4",
                     help="the dialect the vehicle speaks (default px4)")
-    sv.add_argument("--signing-key", metavar="FILE",
+    sv.add_argument("--signing-key", metavar="FILE", type=_signing_key,
                     help="MAVLink 2 signing: a 32-byte key, or any text whose SHA-256 is used")
-    sv.add_argument("--realtime", type=float, default=1.0, metavar="FACTOR",
-                    help="real-time factor (default 1)")
-    sv.add_argument("--duration", type=float, metavar="S",
-                    help="stop after S wall-clock seconds")
-    sv.add_argument("--out", metavar="DIR", help="folder for results.csv and the .tlog")
-    sv.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
+    sv.add_argument("--realtime", type=_positive("--realtime", MIN_REALTIME, MAX_REALTIME),
+                    default=1.0, metavar="FACTOR",
+                    help=f"real-time factor (default 1; {MIN_REALTIME:g} to {MAX_REALTIME:g})")
+    sv.add_argument("--duration", type=_positive("--duration", 0.0, threading.TIMEOUT_MAX),
+                    metavar="S", help="stop after S wall-clock seconds")
+    sv.add_argument("--out", metavar="DIR", type=_path("--out", folder=True),
+                    help="folder for results.csv and the .tlog")
+    sv.add_argument("--set", action="append", metavar="KEY=VALUE", type=_assignment,
+                    help="override a key")
     sv.set_defaults(func=_serve)
 
     v = sub.add_parser("verify", help="check scenarios' [expect] criteria (exit 1 on failure)")
     v.add_argument("scenarios", nargs="+", metavar="SCENARIO",
                    help="scenario files or folders of them")
-    v.add_argument("--junit", metavar="FILE", help="write a JUnit XML report")
-    v.add_argument("--out", metavar="DIR", help="also keep each run's files in DIR/NAME")
-    v.add_argument("--set", action="append", metavar="KEY=VALUE",
+    v.add_argument("--junit", metavar="FILE", type=_path("--junit", folder=False),
+                   help="write a JUnit XML report")
+    v.add_argument("--out", metavar="DIR", type=_path("--out", folder=True),
+                   help="also keep each run's files in DIR/NAME")
+    v.add_argument("--set", action="append", metavar="KEY=VALUE", type=_assignment,
                    help="override a key in every scenario (repeatable)")
     v.set_defaults(func=_verify)
 
     w = sub.add_parser("sweep", help="many runs of a scenario over grids or distributions "
                                      "(a local pool or a Dask cluster): a table, a summary")
     w.add_argument("spec", help="a sweep spec (TOML), e.g. scenarios/robustness.toml")
-    w.add_argument("--out", metavar="DIR",
+    w.add_argument("--out", metavar="DIR", type=_path("--out"),
                    help="output folder (default results/sweeps/NAME); rerunning into it "
                         "skips the runs already done")
-    w.add_argument("--workers", type=int, metavar="N",
-                   help="local worker processes (default: this machine's cores)")
-    w.add_argument("--scheduler", metavar="ADDRESS",
+    w.add_argument("--workers", type=_workers, metavar="N",
+                   help="local worker processes (default: this machine's cores; at most "
+                        f"{WORKERS_PER_CORE} per core)")
+    w.add_argument("--scheduler", metavar="ADDRESS", type=_scheduler,
                    help="run on an existing dask.distributed cluster, e.g. "
                         "tcp://127.0.0.1:8786")
-    w.add_argument("--seed", type=int, help="override the spec's seed")
-    w.add_argument("--samples", type=int, metavar="N", help="override the spec's samples")
+    w.add_argument("--seed", type=_seed, help="override the spec's seed (an integer >= 0)")
+    w.add_argument("--samples", type=_samples, metavar="N",
+                   help="override the spec's samples")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
     w.add_argument("--no-figures", action="store_true",
                    help="skip success.png and settle_time.png")
@@ -335,17 +609,40 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("analyze", help="linearised loops of a scenario (python-control): "
                                        "poles, discrete loop at T, margins, SI gains")
     a.add_argument("scenario", help="a scenario file (TOML)")
-    a.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
-    a.add_argument("--poles", type=float, nargs=2, default=(-2.0, -2.0), metavar="P",
+    a.add_argument("--set", action="append", metavar="KEY=VALUE", type=_assignment,
+                   help="override a key")
+    a.add_argument("--poles", type=_pole, nargs=2, default=(-2.0, -2.0), metavar="P",
                    help="poles for the altitude and yaw pole placement (default -2 -2)")
-    a.add_argument("--json", metavar="FILE", help="also write the report as JSON")
+    a.add_argument("--json", metavar="FILE", type=_path("--json", folder=False),
+                   help="also write the report as JSON")
     a.set_defaults(func=_analyze)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command: its exit status (argparse's errors exit 2 by SystemExit)."""
+    from quadcosim.fmu import BuildError
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    # until a run installs its own handling (which stops it at a communication point),
+    # SIGTERM ends the command as Ctrl-C does, with a message (a sweep has its own)
+    old = None
+    if args.func is not _sweep and threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _raise_signalled)
+    try:
+        return args.func(args)
+    except BuildError as e:
+        print(f"quadcosim: the plant FMU cannot be built: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("quadcosim: interrupted (SIGINT)", file=sys.stderr)
+        return 128 + signal.SIGINT
+    except _Signalled as e:
+        print(f"quadcosim: stopped by {signal.Signals(e.signum).name}", file=sys.stderr)
+        return 128 + e.signum
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 if __name__ == "__main__":

@@ -246,6 +246,7 @@ def test_verify_checks_every_file_before_running_any(tmp_path):
 
 
 @pytest.mark.parametrize("assignment, message", [
+    # the parser's own check names the command
     ("controller.a_z1", r"--set 'controller\.a_z1': expected KEY=VALUE, e\.g\. .*"),
     ("name.x=1", r"--set name\.x: 'name' is not a table"),
     # hover has no gusts: the index makes a table, which is no list of gusts
@@ -258,7 +259,7 @@ def test_bad_set_exits_2(tmp_path, assignment, message):
                cwd=tmp_path)
     no_traceback(proc)
     assert proc.returncode == 2
-    assert re.fullmatch(f"quadcosim: {message}\n", proc.stderr), proc.stderr
+    assert re.fullmatch(f"quadcosim( run)?: {message}\n", proc.stderr), proc.stderr
 
 
 def test_set_values_are_toml_or_bare_strings():
