@@ -83,8 +83,9 @@ class Model:
     w_max: float = 1000.0
 
     def __post_init__(self):
-        if self.b == 0:  # allocate() divides by b / k: without a reaction couple, (7), no
-            raise ValueError("b = 0: the motors could not make a yaw moment")  # speeds do
+        # allocate() divides by b / k: without a reaction couple, (7), no speeds make yaw
+        if self.b == 0:
+            raise ValueError("b = 0: the motors could not make a yaw moment, (7)")
 
 
 def sat(s: float, M: float) -> float:
