@@ -82,6 +82,11 @@ class Model:
     w_min: float = 0.0
     w_max: float = 1000.0
 
+    def __post_init__(self):
+        # allocate() divides by b / k: without a reaction couple, (7), no speeds make yaw
+        if self.b == 0:
+            raise ValueError("b = 0: the motors could not make a yaw moment, (7)")
+
 
 def sat(s: float, M: float) -> float:
     """The saturation sigma_i of figure 3: linear in [-M, M], constant outside."""
