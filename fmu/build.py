@@ -93,6 +93,7 @@ def _variables_h(guid: str) -> str:
         f"#define NB {len(V.BOOLEANS)}",
         f"#define NX {len(V.STATES)}",
         f"#define NZ {V.N_EVENT_INDICATORS}",
+        f"#define QC_MAX_STEPS_PER_DOSTEP {V.MAX_SOLVER_STEPS_PER_DOSTEP}LL",
         "enum {",
     ]
     lines += [f"    VR_{V.c_ident(v.name)} = {vrs[v.name]}," for v in V.REALS]

@@ -19,6 +19,11 @@ T_PAPER = 1.0 / 14.0
 #: Internal RK4 steps per paper sampling period (default of parameter ``solver_step``).
 SUBSTEPS_PER_T = 100
 
+#: The most RK4 steps one ``fmi2DoStep`` takes: it bounds the work of a single call (about
+#: 0.3 s on a 2020s core). With the default solver_step the largest step is about 714 s; a
+#: longer step is refused with a message that gives the largest one.
+MAX_SOLVER_STEPS_PER_DOSTEP = 1_000_000
+
 
 @dataclass(frozen=True)
 class Var:
@@ -63,7 +68,8 @@ REALS: tuple[Var, ...] = (
     _param("w_max", "rad/s", 1000.0, 0.0, 1e5, "Highest motor speed"),
     _param("g", "m/s2", 9.81, 0.0, 100.0, "Gravitational acceleration g, eq. (3)"),
     _param("solver_step", "s", T_PAPER / SUBSTEPS_PER_T, 1e-7, 1.0,
-           "Fixed RK4 step of Co-Simulation; every communication step must be a multiple"),
+           "Fixed RK4 step of Co-Simulation; every communication step must be a multiple, "
+           f"and one fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} of them"),
     # -- initial state ------------------------------------------------------------------
     _param("x0", "m", 0.0, -1e6, 1e6, "Initial x"),
     _param("y0", "m", 0.0, -1e6, 1e6, "Initial y"),

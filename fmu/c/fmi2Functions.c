@@ -40,6 +40,9 @@ typedef enum {
 
 #define MAGIC 0x51434d31u /* "QCM1": tag of a serialized FMU state */
 
+/* A step count above 2^53 could not be converted to a double exactly. */
+#define MAX_NSTEPS (1LL << 53)
+
 typedef struct {
     ModelData d;   /* the model: by value, copied whole by fmi2GetFMUstate */
     ModelMode mode;
@@ -62,6 +65,11 @@ typedef struct {
     fmi2Boolean stop_time_defined;
     double stop_time;
 } SavedState;
+
+/* Co-Simulation time from the start time and the integer count of RK4 steps: no drift. */
+static double cs_time(const ModelData *d) {
+    return d->t0 + (double)d->nsteps * d->r[VR_solver_step];
+}
 
 /* ---- logging ---------------------------------------------------------------------- */
 
@@ -455,7 +463,8 @@ static fmi2Status check_saved(Instance *S, const SavedState *s, const char *fn) 
         ((s->mode == ModelEventMode || s->mode == ModelContinuousTimeMode) &&
          S->type != fmi2ModelExchange))
         return fail(S, "%s: the state holds an invalid mode (%d)", fn, (int)s->mode);
-    if (!isfinite(s->d.t0) || !isfinite(s->d.time) || s->d.nsteps < 0)
+    if (!isfinite(s->d.t0) || !isfinite(s->d.time) || s->d.nsteps < 0 ||
+        s->d.nsteps > MAX_NSTEPS)
         return fail(S, "%s: the state holds an invalid time", fn);
     for (i = 0; i < NR; i++) {
         const VarInfo *v = &QC_REAL_INFO[i];
@@ -464,6 +473,23 @@ static fmi2Status check_saved(Instance *S, const SavedState *s, const char *fn) 
                          (!isfinite(x) || x < v->min || x > v->max)))
             return fail(S, "%s: the state holds an invalid value %s = %g", fn, v->name, x);
     }
+    /* The times must agree: in Co-Simulation the time is computed from the start time and
+     * the step count, so a state that holds another is corrupt (and a changed start time
+     * would make the next step catch up on any number of RK4 steps). Model Exchange takes
+     * no steps of its own: its time is the one set by the importer. */
+    if (S->type == fmi2CoSimulation) {
+        double hs = s->d.r[VR_solver_step], t = cs_time(&s->d);
+        if (s->d.time != t)
+            return fail(S, "%s: the state's times disagree: time = %.17g s, but start time "
+                           "%.17g s + %lld steps of solver_step = %.17g s is %.17g s", fn,
+                        s->d.time, s->d.t0, s->d.nsteps, hs, t);
+    } else if (s->d.nsteps != 0) {
+        return fail(S, "%s: the state's times disagree: a Model Exchange state with %lld "
+                       "Co-Simulation steps", fn, s->d.nsteps);
+    }
+    if (s->stop_time_defined && !(isfinite(s->stop_time) && s->stop_time >= s->d.t0))
+        return fail(S, "%s: the state's times disagree: stop time %.17g s is before the "
+                       "start time %.17g s", fn, s->stop_time, s->d.t0);
     return fmi2OK;
 }
 
@@ -677,6 +703,13 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
     return fail(S, "fmi2GetRealOutputDerivatives: the FMU provides no output derivatives");
 }
 
+static fmi2Status too_long(Instance *S, double h, double hs) {
+    return fail(S, "fmi2DoStep: communicationStepSize = %.17g s is longer than the largest "
+                   "step, %.6g s: one fmi2DoStep takes at most %lld RK4 steps of solver_step "
+                   "= %.17g s", h, (double)QC_MAX_STEPS_PER_DOSTEP * hs,
+                QC_MAX_STEPS_PER_DOSTEP, hs);
+}
+
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     ModelContext ctx;
@@ -696,9 +729,14 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
     if (fabs(t - S->d.time) > tol)
         return fail(S, "fmi2DoStep: currentCommunicationPoint = %.17g, expected %.17g", t,
                     S->d.time);
+    /* Bounded work: one call takes at most QC_MAX_STEPS_PER_DOSTEP RK4 steps (the
+     * comparison is in floating point, so that no step is too long for it). */
+    if (!((t + h - cs_time(&S->d)) / hs < (double)QC_MAX_STEPS_PER_DOSTEP + 0.5))
+        return too_long(S, h, hs);
     /* The step must end on the solver grid t0 + n * solver_step; checking the end point
      * (not h alone) keeps small per-step mismatches from adding up. */
     n = llround((t + h - S->d.t0) / hs) - S->d.nsteps;
+    if (n > QC_MAX_STEPS_PER_DOSTEP) return too_long(S, h, hs); /* rounding at a huge t0 */
     if (n < 1 || fabs(S->d.t0 + (double)(S->d.nsteps + n) * hs - (t + h)) > tol)
         return fail(S, "fmi2DoStep: communicationStepSize = %.17g s is not a multiple of "
                        "solver_step = %.17g s (the step would end at %.17g s, off the grid "
@@ -710,8 +748,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
     for (i = 0; i < n; i++) {
         model_rk4_step(&S->d, hs);
         S->d.nsteps++;
-        /* Time from an integer count of steps: no drift. */
-        S->d.time = S->d.t0 + (double)S->d.nsteps * hs;
+        S->d.time = cs_time(&S->d);
         model_update_contact(&S->d, &ctx);
         if (!model_check_state(&S->d, &ctx)) {
             S->mode = ModelError;

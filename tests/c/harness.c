@@ -457,10 +457,11 @@ static void advance(Inst *I, double out[NR]) {
 
 static void fmu_state_checks(Inst *I) {
     fmi2FMUstate s1 = NULL, s2 = NULL, s3 = NULL;
-    double a[NR], b[NR], c[NR], t1 = I->t;
+    double a[NR], b[NR], c[NR], t1 = I->t, t_fmu = NAN;
     size_t n = 0, n2 = 0, i;
     fmi2Byte *bytes, *bytes2, *junk;
 
+    OK(F.GetRealStatus(I->c, fmi2LastSuccessfulTime, &t_fmu));
     OK(F.GetFMUstate(I->c, &s1));
     CHECK(s1 != NULL, "fmi2GetFMUstate gave a NULL state");
     advance(I, a);
@@ -504,6 +505,23 @@ static void fmu_state_checks(Inst *I) {
     junk[0] ^= 0x5a; /* a corrupted header */
     BAD_R(I, "fmi2DeSerializeFMUstate", F.DeSerializeFMUstate(I->c, junk, n, &s3));
     CHECK(s3 == NULL, "a refused fmi2DeSerializeFMUstate still made a state");
+    /* Co-Simulation: a state whose time no longer agrees with its start time and step
+     * count (found in the bytes by its value) is refused by both ways in. */
+    if (I->type == fmi2CoSimulation) {
+        size_t at = 0, matches = 0;
+        const double moved = t_fmu + 1.0;
+        for (i = 0; i + sizeof t_fmu <= n; i++)
+            if (memcmp(bytes + i, &t_fmu, sizeof t_fmu) == 0) matches++, at = i;
+        CHECK(matches == 1, "the time %.17g occurs %u times in the state", t_fmu,
+              (unsigned)matches);
+        if (matches == 1) {
+            memcpy(junk, bytes, n);
+            memcpy(junk + at, &moved, sizeof moved);
+            BAD_R(I, "fmi2DeSerializeFMUstate", F.DeSerializeFMUstate(I->c, junk, n, &s3));
+            CHECK(s3 == NULL, "a refused fmi2DeSerializeFMUstate still made a state");
+            BAD_R(I, "fmi2SetFMUstate", F.SetFMUstate(I->c, (fmi2FMUstate)junk));
+        }
+    }
     for (i = 0; i < n + 16; i++) junk[i] = (fmi2Byte)next_byte();
     BAD_R(I, "fmi2SetFMUstate", F.SetFMUstate(I->c, (fmi2FMUstate)junk));
     s3 = (fmi2FMUstate)junk; /* not a state of the FMU: must not be overwritten */
@@ -708,6 +726,8 @@ static void bad_cs(Inst *I) {
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, NAN, fmi2False));
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, HUGE_VAL, fmi2False));
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, 1e300, fmi2False));
+    BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, 1e20, fmi2False));
+    BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, 1e4, fmi2False)); /* too long */
     BAD_R(I, "currentCommunicationPoint", F.DoStep(I->c, I->t + T_STEP, T_STEP, fmi2False));
     BAD_R(I, "currentCommunicationPoint", F.DoStep(I->c, I->t - hs, T_STEP, fmi2False));
     BAD_R(I, "currentCommunicationPoint", F.DoStep(I->c, I->t + 0.5 * hs, T_STEP, fmi2False));
