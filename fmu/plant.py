@@ -192,7 +192,7 @@ class Plant:
                                [_VRS["in_contact"]])[0])
 
     def step(self, h: float) -> None:
-        """Advance one communication step of h seconds (a multiple of solver_step)."""
+        """Advance one communication step of h > 0 seconds."""
         self._call("fmi2DoStep", self._slave.doStep, currentCommunicationPoint=self.time,
                    communicationStepSize=h)
         self.time += h

@@ -68,8 +68,9 @@ REALS: tuple[Var, ...] = (
     _param("w_max", "rad/s", 1000.0, 0.0, 1e5, "Highest motor speed"),
     _param("g", "m/s2", 9.81, 0.0, 100.0, "Gravitational acceleration g, eq. (3)"),
     _param("solver_step", "s", T_PAPER / SUBSTEPS_PER_T, 1e-7, 1.0,
-           "Fixed RK4 step of Co-Simulation; every communication step must be a multiple, "
-           f"and one fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} of them"),
+           "Fixed RK4 step of Co-Simulation, on the grid startTime + n solver_step (a "
+           "communication step that ends off the grid ends with a shorter RK4 step); one "
+           f"fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} RK4 steps"),
     # -- initial state ------------------------------------------------------------------
     _param("x0", "m", 0.0, -1e6, 1e6, "Initial x"),
     _param("y0", "m", 0.0, -1e6, 1e6, "Initial y"),

@@ -50,9 +50,10 @@ def test_unknown_name_lists_the_valid_ones(fmu_path):
             plant.get(["altitude"])
 
 
-@pytest.mark.parametrize("h, match", [(0.001, "not a multiple of solver_step"),
-                                      (-T, "must be positive"), (0.0, "must be positive"),
-                                      (math.nan, "must be finite")])
+@pytest.mark.parametrize("h, match", [(-T, "must be positive"), (0.0, "must be positive"),
+                                      (-1e-300, "must be positive"),
+                                      (math.nan, "must be finite"),
+                                      (math.inf, "must be finite")])
 def test_bad_communication_steps(fmu_path, h, match):
     with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
         with pytest.raises(PlantError, match=match):
@@ -66,14 +67,28 @@ def test_wrong_communication_point(fmu_path):
             plant.step(T)
 
 
-def test_near_multiples_do_not_add_up_silently(fmu_path):
-    """A step a hair off a multiple of solver_step is refused as soon as the end point
-    leaves the solver grid, with the step-size reason."""
-    h = 0.071428571  # 1/14 s truncated to nanoseconds, solver_step = 1/1400 s
+def test_wrong_communication_point_between_grid_points(fmu_path):
+    """After a step that ends between two points of the solver grid the FMU expects the
+    next step where that one ended, not on the grid."""
+    hs = T / 100
     with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
-        with pytest.raises(PlantError, match="not a multiple of solver_step"):
-            for n in range(1, 10):
-                plant.step_to(n * h)
+        plant.step(0.3 * hs)
+        plant.time = 0.0
+        with pytest.raises(PlantError, match=r"currentCommunicationPoint = 0, expected "
+                                             r"0\.000214285714"):
+            plant.step(T)
+
+
+def test_near_multiples_are_taken_and_the_clock_does_not_drift(fmu_path):
+    """Steps a hair off a multiple of solver_step (1/14 s truncated to nanoseconds, as
+    libcosim steps) are taken for 100 s; at each call the FMU's time must match the
+    master's k h within 1e-6 solver_step, so a clock kept on the solver grid (or one that
+    drifted by the 4.3e-10 s by which each step misses the grid) would be refused."""
+    h = 0.071428571
+    with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
+        for n in range(1, 1401):
+            plant.step_to(n * h)
+        assert plant.time == 1400 * h
 
 
 def test_diverged_state_is_an_error_naming_the_state(fmu_path):

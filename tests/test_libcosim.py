@@ -1,13 +1,15 @@
 """A third-party master runs the FMU: libcosim (libcosimpy) against fmpy.
 
 libcosim keeps time as integer nanoseconds, so its "1/14 s" step is 71 428 571 ns and
-140 of them end 6e-8 s before 10 s. Both masters therefore use that step,
-h = 71428571e-9 s, and the FMU's internal RK4 step is set to h / 100 in both, so that they
+140 of them end 6e-8 s before 10 s. The first test has both masters use that step,
+h = 71428571e-9 s, with the FMU's internal RK4 step set to h / 100 in both, so that they
 ask the FMU for exactly the same computation; the outputs must then agree to 1e-9 at every
-communication point.
+communication point. The second runs libcosim with the default parameters, where h is no
+multiple of the solver step, against the exact-multiple path.
 
 libcosim aborts the whole process on some FMU errors (e.g. in exitInitializationMode), so
-the test that provokes an error runs libcosim in a child process.
+the second test, which would see such an error if the FMU refused the step, runs libcosim
+in a child process.
 """
 
 from __future__ import annotations
@@ -18,7 +20,6 @@ import subprocess
 import sys
 import textwrap
 
-import pytest
 from libcosimpy.CosimEnums import CosimExecutionState
 from libcosimpy.CosimExecution import CosimExecution
 from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
@@ -108,57 +109,73 @@ def test_libcosim_matches_fmpy_for_10_s(fmu_path):
     assert max(abs(row[COMPARED.index("phi")]) for row in fmpy) < 0.5
 
 
-# Run in a child process: if libcosim aborted on the FMU's error, pytest would die too.
+# Run in a child process: if libcosim aborted on an FMU error, pytest would die too.
 _CHILD = textwrap.dedent("""
     import json, sys
     from libcosimpy._internal import get_last_error_message
     from libcosimpy.CosimExecution import CosimExecution
     from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
     from libcosimpy.CosimSlave import CosimLocalSlave
     from quadcosim.fmu.plant import resolve
 
     fmu, step_ns, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+    initial, names = json.loads(sys.argv[4]), json.loads(sys.argv[5])
     log_output_level(CosimLogLevel.ERROR)
     execution = CosimExecution.from_step_size(step_ns)
     slave = CosimLocalSlave(fmu_path=fmu, instance_name="quad")
     if not slave.ptr():
         sys.exit("no slave: " + get_last_error_message())
     index = execution.add_local_slave(slave)
-    (vr,) = resolve(["z0"])
-    execution.real_initial_value(index, vr, 50.0)  # solver_step keeps its default
-    failed_at, message = None, ""
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer)
+    for name, value in initial.items():  # solver_step keeps its default
+        (vr,) = resolve([name])
+        execution.real_initial_value(index, vr, float(value))
+    failed_at, message, rows = None, "", []
     for k in range(1, n + 1):
         if not execution.step():
             failed_at, message = k, get_last_error_message()
             break
+        rows.append(observer.last_real_values(index, resolve(names)))
     status = execution.status()
-    print("RESULT", json.dumps({"failed_at": failed_at, "message": message,
+    print("RESULT", json.dumps({"failed_at": failed_at, "message": message, "rows": rows,
                       "state": status.state, "time_ns": status.current_time}), flush=True)
 """)
 
 
-def test_libcosim_reports_a_step_that_is_no_multiple_of_the_default_solver_step(fmu_path):
-    """With the default solver_step = 1/1400 s, libcosim's 71 428 571 ns step is not a
-    multiple of it: the FMU's doStep fails, and libcosim reports it (step() returns
-    False, the execution is in its error state) instead of crashing.
-
-    The step misses 100 solver steps by 4.3e-10 s, inside the FMU's tolerance of
-    1e-6 solver_step = 7.1e-10 s, so the first step is accepted; the FMU checks where each
-    step ends against its grid t0 + n solver_step, so at the second step the mismatch
-    (8.6e-10 s) is refused, for the step size, before it can add up."""
-    proc = subprocess.run([sys.executable, "-c", _CHILD, str(fmu_path), str(STEP_NS), "10"],
-                          capture_output=True, text=True, timeout=60)
-    if proc.returncode < 0:
-        pytest.skip(f"libcosim aborted the process (signal {-proc.returncode}) on the "
-                    f"FMU's doStep error instead of reporting it")
+def test_libcosim_steps_the_default_fmu_at_its_integer_nanosecond_step(fmu_path):
+    """With the default parameters (solver_step = 1/1400 s) libcosim's 1/14 s step of
+    71 428 571 ns is no multiple of the solver step: the FMU takes it anyway (sub-steps
+    split at the solver grid and at the communication points), for all 140 steps, and
+    ends where the exact-multiple path (solver_step = 71 428 571 ns / 100, driven by fmpy
+    at the same communication points) ends: to 1e-9 in pose and velocities and 1e-7 in
+    the motor speeds, the tolerances of docs/model.md (measured: 7e-11 and 7e-9)."""
+    initial = {"z0": 50.0, "w_init": 650.0,
+               **{f"w{i + 1}_cmd": w for i, w in enumerate(COMMANDS)}}
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(fmu_path), str(STEP_NS),
+                           str(N_STEPS), json.dumps(initial), json.dumps(COMPARED)],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     # libcosim's own log lines go to stdout as well: pick out ours.
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, proc.stdout + proc.stderr
     result = json.loads(lines[-1].removeprefix("RESULT "))
-    assert result["failed_at"] is not None, "libcosim ran all steps: the mismatch went unseen"
-    assert result["failed_at"] == 2, result
-    assert "fmi2DoStep" in result["message"], result
-    assert "not a multiple of solver_step" in result["message"], result
-    assert result["state"] == CosimExecutionState.ERROR.value, result
-    assert result["time_ns"] == (result["failed_at"] - 1) * STEP_NS, result
+    assert result["failed_at"] is None, result["message"]
+    assert result["state"] != CosimExecutionState.ERROR.value
+    assert result["time_ns"] == N_STEPS * STEP_NS
+
+    with Plant(params={"z0": 50.0, "w_init": 650.0, "solver_step": SOLVER_STEP},
+               fmu=fmu_path) as plant:
+        plant.set_inputs(COMMANDS)
+        exact = []
+        for k in range(1, N_STEPS + 1):
+            plant.step_to(k * H)
+            exact.append(plant.get(COMPARED))
+    err = {name: max(abs(a[i] - b[i]) for a, b in zip(result["rows"], exact, strict=True))
+           for i, name in enumerate(COMPARED)}
+    print("libcosim at the default solver_step against the exact-multiple path:",
+          {k: f"{v:.1e}" for k, v in err.items()})
+    pose = ["x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi"]
+    assert max(err[k] for k in pose) <= 1e-9, err
+    assert max(err.values()) <= 1e-7, err

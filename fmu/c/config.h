@@ -33,8 +33,9 @@ typedef struct {
     double r[NR];            /* every Real variable, indexed by its value reference */
     fmi2Boolean in_contact;  /* resting on the ground at z = 0 */
     double t0;               /* start time */
-    long long nsteps;        /* Co-Simulation: RK4 steps taken since t0 */
-    double time;             /* t0 + nsteps * solver_step (CS); the set time (ME) */
+    long long nsteps;        /* Co-Simulation: whole solver steps of the grid since t0 */
+    double off;              /* Co-Simulation: time past grid point nsteps, in [0, solver_step) */
+    double time;             /* t0 + nsteps * solver_step + off (CS); the set time (ME) */
     int dirty;               /* outputs must be recomputed before a get */
 } ModelData;
 

@@ -66,10 +66,13 @@ typedef struct {
     double stop_time;
 } SavedState;
 
-/* Co-Simulation time from the start time and the integer count of RK4 steps: no drift. */
-static double cs_time(const ModelData *d) {
-    return d->t0 + (double)d->nsteps * d->r[VR_solver_step];
+/* Co-Simulation time. The solver grid is t0 + n * solver_step, with n an integer; the time
+ * is grid point nsteps plus the offset off past it (0 on the grid), so it never drifts. */
+static double grid_point(const ModelData *d, long long n) {
+    return d->t0 + (double)n * d->r[VR_solver_step];
 }
+
+static double cs_time(const ModelData *d) { return grid_point(d, d->nsteps) + d->off; }
 
 /* ---- logging ---------------------------------------------------------------------- */
 
@@ -248,6 +251,7 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
     S->d.t0 = startTime;
     S->d.time = startTime;
     S->d.nsteps = 0;
+    S->d.off = 0.0;
     S->stop_time_defined = stopTimeDefined;
     S->stop_time = stopTime;
     return fmi2OK;
@@ -464,7 +468,7 @@ static fmi2Status check_saved(Instance *S, const SavedState *s, const char *fn) 
          S->type != fmi2ModelExchange))
         return fail(S, "%s: the state holds an invalid mode (%d)", fn, (int)s->mode);
     if (!isfinite(s->d.t0) || !isfinite(s->d.time) || s->d.nsteps < 0 ||
-        s->d.nsteps > MAX_NSTEPS)
+        s->d.nsteps > MAX_NSTEPS || !(s->d.off >= 0.0))
         return fail(S, "%s: the state holds an invalid time", fn);
     for (i = 0; i < NR; i++) {
         const VarInfo *v = &QC_REAL_INFO[i];
@@ -479,13 +483,14 @@ static fmi2Status check_saved(Instance *S, const SavedState *s, const char *fn) 
      * no steps of its own: its time is the one set by the importer. */
     if (S->type == fmi2CoSimulation) {
         double hs = s->d.r[VR_solver_step], t = cs_time(&s->d);
-        if (s->d.time != t)
+        if (s->d.time != t || !(s->d.off < hs))
             return fail(S, "%s: the state's times disagree: time = %.17g s, but start time "
-                           "%.17g s + %lld steps of solver_step = %.17g s is %.17g s", fn,
-                        s->d.time, s->d.t0, s->d.nsteps, hs, t);
-    } else if (s->d.nsteps != 0) {
-        return fail(S, "%s: the state's times disagree: a Model Exchange state with %lld "
-                       "Co-Simulation steps", fn, s->d.nsteps);
+                           "%.17g s + %lld steps of solver_step = %.17g s + %.17g s past "
+                           "that grid point is %.17g s", fn, s->d.time, s->d.t0,
+                        s->d.nsteps, hs, s->d.off, t);
+    } else if (s->d.nsteps != 0 || s->d.off != 0.0) {
+        return fail(S, "%s: the state's times disagree: a Model Exchange state with "
+                       "Co-Simulation steps", fn);
     }
     if (s->stop_time_defined && !(isfinite(s->stop_time) && s->stop_time >= s->d.t0))
         return fail(S, "%s: the state's times disagree: stop time %.17g s is before the "
@@ -710,11 +715,30 @@ static fmi2Status too_long(Instance *S, double h, double hs) {
                 QC_MAX_STEPS_PER_DOSTEP, hs);
 }
 
+/* One RK4 sub-step of length h that ends dn grid points further on, off past the last;
+ * then the ground contact and the state checks (0 if the state diverged). */
+static int substep(Instance *S, double h, long long dn, double off, const ModelContext *ctx) {
+    model_rk4_step(&S->d, h);
+    S->d.nsteps += dn;
+    S->d.off = off;
+    S->d.time = cs_time(&S->d);
+    model_update_contact(&S->d, ctx);
+    return model_check_state(&S->d, ctx);
+}
+
+/* Any positive communication step. Sub-steps break at every point of the grid
+ * t0 + n * solver_step and at the communication points: from an offset past a grid point
+ * a shorter first sub-step reaches the next grid point, then whole solver steps follow, and
+ * a shorter last one ends the step past the grid (the offset is kept, so the time stays
+ * t0 + n * solver_step + offset and never drifts). A step that starts and ends on the grid
+ * (within the tolerance) is whole solver steps only, so a communication step that is a
+ * multiple of solver_step is integrated by exactly the same arithmetic as a run of
+ * single-solver-step communication steps. */
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
                       fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
     ModelContext ctx;
-    double hs, tol;
-    long long n, i;
+    double hs, tol, t_end, rel, last;
+    long long n_rel, count, k;
     ENTER("fmi2DoStep", ModelStepComplete)
     REQUIRE_TYPE("fmi2DoStep", fmi2CoSimulation)
     (void)noSetFMUStatePriorToCurrentPoint;
@@ -729,34 +753,49 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h,
     if (fabs(t - S->d.time) > tol)
         return fail(S, "fmi2DoStep: currentCommunicationPoint = %.17g, expected %.17g", t,
                     S->d.time);
-    /* Bounded work: one call takes at most QC_MAX_STEPS_PER_DOSTEP RK4 steps (the
-     * comparison is in floating point, so that no step is too long for it). */
-    if (!((t + h - cs_time(&S->d)) / hs < (double)QC_MAX_STEPS_PER_DOSTEP + 0.5))
-        return too_long(S, h, hs);
-    /* The step must end on the solver grid t0 + n * solver_step; checking the end point
-     * (not h alone) keeps small per-step mismatches from adding up. */
-    n = llround((t + h - S->d.t0) / hs) - S->d.nsteps;
-    if (n > QC_MAX_STEPS_PER_DOSTEP) return too_long(S, h, hs); /* rounding at a huge t0 */
-    if (n < 1 || fabs(S->d.t0 + (double)(S->d.nsteps + n) * hs - (t + h)) > tol)
-        return fail(S, "fmi2DoStep: communicationStepSize = %.17g s is not a multiple of "
-                       "solver_step = %.17g s (the step would end at %.17g s, off the grid "
-                       "t0 + n * solver_step)", h, hs, t + h);
-    if (S->stop_time_defined && t + h > S->stop_time + tol)
-        return fail(S, "fmi2DoStep: the step to %.17g s passes the stop time %.17g s", t + h,
+    t_end = t + h;
+    /* Bounded work: one call takes at most QC_MAX_STEPS_PER_DOSTEP RK4 steps. This first
+     * test, in floating point, keeps the integer arithmetic below in range. */
+    rel = (t_end - grid_point(&S->d, S->d.nsteps)) / hs; /* grid points to the end */
+    if (!(rel < (double)QC_MAX_STEPS_PER_DOSTEP + 2.0)) return too_long(S, h, hs);
+    /* Where the step ends: on grid point nsteps + n_rel (last = 0), or last past it. */
+    n_rel = llround(rel);
+    if (n_rel >= 1 && fabs(grid_point(&S->d, S->d.nsteps + n_rel) - t_end) <= tol) {
+        last = 0.0;
+    } else {
+        n_rel = (long long)floor(rel);
+        if (n_rel < 0) n_rel = 0;
+        if (grid_point(&S->d, S->d.nsteps + n_rel + 1) <= t_end) n_rel++;
+        if (n_rel > 0 && grid_point(&S->d, S->d.nsteps + n_rel) > t_end) n_rel--;
+        last = t_end - grid_point(&S->d, S->d.nsteps + n_rel);
+        if (!(last > 0.0)) last = 0.0;
+        if (!(last < hs)) last = nextafter(hs, 0.0);
+    }
+    count = n_rel + (last > 0.0 ? 1 : 0);
+    if (count > QC_MAX_STEPS_PER_DOSTEP) return too_long(S, h, hs);
+    if (S->stop_time_defined && t_end > S->stop_time + tol)
+        return fail(S, "fmi2DoStep: the step to %.17g s passes the stop time %.17g s", t_end,
                     S->stop_time);
     ctx = context(S);
-    for (i = 0; i < n; i++) {
-        model_rk4_step(&S->d, hs);
-        S->d.nsteps++;
-        S->d.time = cs_time(&S->d);
-        model_update_contact(&S->d, &ctx);
-        if (!model_check_state(&S->d, &ctx)) {
-            S->mode = ModelError;
-            return fmi2Error;
+    if (n_rel == 0) {
+        /* The step ends before the next grid point. A step that, within the tolerance,
+         * does not get past the current time leaves the state as it is. */
+        if (last > S->d.off && !substep(S, last - S->d.off, 0, last, &ctx)) goto diverged;
+    } else {
+        k = 0;
+        if (S->d.off > 0.0) { /* to the next grid point */
+            if (!substep(S, hs - S->d.off, 1, 0.0, &ctx)) goto diverged;
+            k = 1;
         }
+        for (; k < n_rel; k++)
+            if (!substep(S, hs, 1, 0.0, &ctx)) goto diverged;
+        if (last > 0.0 && !substep(S, last, 0, last, &ctx)) goto diverged;
     }
     model_calculate_values(&S->d);
     return fmi2OK;
+diverged:
+    S->mode = ModelError;
+    return fmi2Error;
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c) {

@@ -717,10 +717,12 @@ static void bad_cs(Inst *I) {
 
     bad_running_common(I);
 
-    /* fmi2DoStep: step sizes, communication points */
-    BAD_R(I, "solver_step", F.DoStep(I->c, I->t, 1.5 * hs, fmi2False));
-    BAD_R(I, "solver_step", F.DoStep(I->c, I->t, 0.4 * hs, fmi2False));
-    BAD_R(I, "solver_step", F.DoStep(I->c, I->t, T_STEP + 0.3 * hs, fmi2False));
+    /* fmi2DoStep: any positive step is taken, multiple of solver_step or not */
+    cs_step(I, 1.5 * hs);
+    cs_step(I, 0.4 * hs);
+    cs_step(I, T_STEP + 0.3 * hs);
+    cs_step(I, 1e-3);
+    /* step sizes, communication points */
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, -T_STEP, fmi2False));
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, 0.0, fmi2False));
     BAD_R(I, "communicationStepSize", F.DoStep(I->c, I->t, NAN, fmi2False));
@@ -918,6 +920,12 @@ static void cs_cycle(int cycle, int nsteps) {
         cmds_for(&I, k);
         cs_step(&I, T_STEP);
     }
+    /* Steps off the solver grid: an integer-nanosecond 1/14 s (as libcosim steps), and in
+     * every other cycle a step that leaves the FMU between two grid points for the state
+     * checks below. */
+    cs_step(&I, 71428571e-9);
+    cs_step(&I, 71428571e-9);
+    if (cycle % 2 == 0) cs_step(&I, 0.37 * I.hs);
     get_all(&I, out);
     if (I.ground)
         CHECK(!get_contact(&I) && out[VR_z] > 0.0,
