@@ -1,16 +1,16 @@
 #!/usr/bin/env python
 """Cost of one communication step of the bare Quadrotor FMU loop: fmpy against libcosim.
 
-A communication step is h = 1/14 s (the paper's sampling period) with 100 internal RK4
-sub-steps. Each loop, per step, sets the 4 motor commands, advances the FMU and reads 12
-outputs (position, velocity, Euler angles, body rates):
+A communication step is h = 1/14 s (the paper's sampling period) with the default
+SUBSTEPS_PER_T internal RK4 sub-steps. Each loop, per step, sets the 4 motor commands,
+advances the FMU and reads 12 outputs (position, velocity, Euler angles, body rates):
 
 * fmpy: through :class:`quadcosim.fmu.plant.Plant` (``set_inputs``, ``step_to``,
   ``get_vr`` with value references resolved once); h = 1/14 s, default solver_step.
 * libcosim (libcosimpy): an override manipulator sets the commands, ``step()`` advances,
   a last-value observer reads the outputs. libcosim's time is integer nanoseconds, so its
-  step is 71 428 571 ns and solver_step is set to 71428571e-9 / 100 s, again 100 RK4
-  sub-steps.
+  step is 71 428 571 ns and solver_step is set to 71428571e-9 s / SUBSTEPS_PER_T, the
+  same number of RK4 sub-steps.
 
 Also timed: the step alone (fmpy ``step_to``, libcosim ``step()`` with no manipulator or
 observer). Both masters run in this process, interleaved, each repeat on a fresh
@@ -196,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, (_master, _what, fn, io) in enumerate(loops):
             times[i].append(fn(fmu, cmds, io=io))
 
-    print(f"Quadrotor FMU, one communication step = h of 100 RK4 sub-steps "
+    print(f"Quadrotor FMU, one communication step = h of {SUBSTEPS_PER_T} RK4 sub-steps "
           f"(fmpy h = 1/14 s; libcosim h = {STEP_NS} ns)")
     print(f"{args.steps} steps per run, {args.repeat} runs per loop, after {WARMUP} warm-up "
           f"steps; FMU {fmu}")

@@ -169,7 +169,7 @@ class PlantSection(_Strict):
     w_min: NonNegative | None = None
     w_max: Positive | None = None
     g: NonNegative | None = None
-    substeps: Annotated[int, Field(ge=1, le=100000)] = 100
+    substeps: Annotated[int, Field(ge=1, le=100000)] = 20
 
     @model_validator(mode="after")
     def _fmu_bounds(self):

@@ -16,12 +16,13 @@ from dataclasses import dataclass
 #: The paper's sampling period T (section 4.2): 1/14 s.
 T_PAPER = 1.0 / 14.0
 
-#: Internal RK4 steps per paper sampling period (default of parameter ``solver_step``).
-SUBSTEPS_PER_T = 100
+#: Internal RK4 steps per paper sampling period (default of parameter ``solver_step``),
+#: chosen by the accuracy study of docs/model.md (bench/bench_fmu_substeps.py).
+SUBSTEPS_PER_T = 20
 
 #: The most RK4 steps one ``fmi2DoStep`` takes: it bounds the work of a single call (about
-#: 0.3 s on a 2020s core). With the default solver_step the largest step is about 714 s; a
-#: longer step is refused with a message that gives the largest one.
+#: 0.3 s on a 2020s core). With the default solver_step the largest step is about 3571 s;
+#: a longer step is refused with a message that gives the largest one.
 MAX_SOLVER_STEPS_PER_DOSTEP = 1_000_000
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
 from quadcosim.fmu.plant import Plant, PlantError
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
 
 from conftest import hover_speed
 
@@ -70,12 +72,13 @@ def test_wrong_communication_point(fmu_path):
 def test_wrong_communication_point_between_grid_points(fmu_path):
     """After a step that ends between two points of the solver grid the FMU expects the
     next step where that one ended, not on the grid."""
-    hs = T / 100
+    hs = T / SUBSTEPS_PER_T  # the default solver_step
     with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
         plant.step(0.3 * hs)
         plant.time = 0.0
+        expected = f"{0.3 * hs:.17g}"[:12]
         with pytest.raises(PlantError, match=r"currentCommunicationPoint = 0, expected "
-                                             r"0\.000214285714"):
+                                             + re.escape(expected)):
             plant.step(T)
 
 

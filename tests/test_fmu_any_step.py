@@ -19,9 +19,10 @@ import pytest
 from fmpy import simulate_fmu
 
 from quadcosim.fmu.plant import Plant
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
 
 T = 1 / 14
-HS = T / 100  # the default solver_step
+HS = T / SUBSTEPS_PER_T  # the default solver_step
 STATE = ["x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi", "p", "q", "r",
          "w1", "w2", "w3", "w4"]
 #: Constant, unequal motor commands: the vehicle climbs, yaws, pitches, rolls and drifts
@@ -29,12 +30,12 @@ STATE = ["x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi", "p", "q", "r",
 COMMANDS = [661.0, 659.0, 661.05, 659.03]
 START = {"z0": 50.0, "w_init": 650.0}
 #: Stated tolerances against the exact-multiple path (docs/model.md), absolute, SI units:
-#: the pose and velocities (x .. phi) to 1e-9 (measured: at most 7e-11 over 10 s), every
-#: state to 1e-7 (measured: at most 2e-8, in the motor speeds of about 650 rad/s during
+#: the pose and velocities (x .. phi) to 1e-7 (measured: at most 1e-8 over 10 s), every
+#: state to 1e-4 (measured: at most 1.4e-5, in the motor speeds of about 650 rad/s during
 #: their first transient). Both paths are RK4 with steps of at most solver_step; they
-#: differ by truncation error, which for the default step is itself 1.6e-10 in the pose
-#: and 1.6e-8 in the motor speeds (against RK4 at 1e-5 s).
-TOL_POSE, TOL = 1e-9, 1e-7
+#: differ by truncation error, of the order of the default step's own: 2.7e-8 in the pose
+#: and 1e-5 to 2e-5 in the motor speeds (against RK4 at 1e-5 s).
+TOL_POSE, TOL = 1e-7, 1e-4
 POSE = slice(0, 9)
 
 
@@ -76,12 +77,13 @@ def _fmu(fmu_path):
 
 
 def test_a_multiple_step_is_whole_solver_steps_bit_for_bit(fmu_path):
-    """At the paper's 1/14 s with the default solver_step the step is 100 whole RK4 steps:
-    it equals, bit for bit, 100 communication steps of one solver_step each (a spurious
-    short sub-step at a grid point, or sub-steps of h / n instead of solver_step, would
-    change the last bits)."""
+    """At the paper's 1/14 s with the default solver_step the step is SUBSTEPS_PER_T whole
+    RK4 steps: it equals, bit for bit, as many communication steps of one solver_step each
+    (a spurious short sub-step at a grid point, or sub-steps of h / n instead of
+    solver_step, would change the last bits)."""
+    n = SUBSTEPS_PER_T
     one = _run([k * T for k in range(1, 29)], {})
-    many = _run([k * HS for k in range(1, 2801)], {})[99::100]
+    many = _run([k * HS for k in range(1, 28 * n + 1)], {})[n - 1::n]
     assert np.array_equal(one, many)
 
 
@@ -97,12 +99,14 @@ def test_any_step_agrees_with_the_exact_multiple_path(dt):
 def test_a_short_step_and_back_onto_the_grid():
     """A step of 0.3 solver_step leaves the FMU between two grid points; the next step,
     ending on the grid, brings it back: afterwards the state is that of one whole step
-    within 1e-12 in the pose and 1e-9 in the motor speeds (the split RK4 step differs from
-    the whole one only by truncation)."""
+    within 1e-8 in the pose and 1e-5 in the motor speeds (the split RK4 step differs from
+    the whole one only by truncation: measured 4e-10 and 5e-7; a lost or mis-sized
+    sub-step of 1 ms moves the motor speeds by about 0.5 rad/s)."""
     split = _run([0.3 * HS, T, 2 * T], {})
     whole = _run([T, 2 * T], {})
     err = np.abs(split[1:] - whole).max(axis=0)
-    assert err[POSE].max() < 1e-12 and err.max() < 1e-9, dict(zip(STATE, err, strict=True))
+    print(f"split step: {err[POSE].max():.1e} (pose), {err.max():.1e} (all)")
+    assert err[POSE].max() < 1e-8 and err.max() < 1e-5, dict(zip(STATE, err, strict=True))
 
 
 @pytest.mark.parametrize("interval", [0.001, 0.0123, 0.1])

@@ -19,10 +19,12 @@ import textwrap
 
 import pytest
 
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
+
 T = 1 / 14
 T0 = 0.123456789  # a start time whose bytes occur nowhere else in a state
 STEPS = 3  # communication steps before the state is taken
-SUBSTEPS = 100  # RK4 steps per T with the default solver_step
+SUBSTEPS = SUBSTEPS_PER_T  # RK4 steps per T with the default solver_step
 MAX_SUBSTEPS = 1_000_000  # the largest number of RK4 steps one fmi2DoStep takes
 BOUND_S = 1.0  # the acceptance bound on the time until the error
 
@@ -123,7 +125,7 @@ def test_huge_step_is_refused_at_once_naming_the_largest_step(fmu_path, h):
 
 def test_the_largest_step_is_taken_and_one_solver_step_more_is_not(fmu_path):
     """The limit is where it is stated: MAX_SUBSTEPS solver steps in one call are taken
-    (the vehicle falls and rests on the ground for 714 s), one more is refused."""
+    (the vehicle falls and rests on the ground), one more is refused."""
     from quadcosim.fmu.plant import Plant, PlantError
 
     hs = T / SUBSTEPS

@@ -41,7 +41,10 @@ def test_model_exchange_with_cvode_agrees_with_co_simulation(fmu_path):
     the FMU's own RK4 (CS) give the same trajectory to 1e-6."""
     n_steps = 42  # 3 s
     commands = _piecewise_commands(n_steps, seed=5)
-    start = {"z0": 20.0, "w_init": hover_speed(), "tau_motor": 0.03, "psi0": 0.2}
+    # 100 RK4 steps per 1/14 s, whose truncation error is far inside the 1e-6 (the
+    # default step's accuracy is the subject of bench/bench_fmu_substeps.py)
+    start = {"z0": 20.0, "w_init": hover_speed(), "tau_motor": 0.03, "psi0": 0.2,
+             "solver_step": T / 100}
     # input signal for fmpy: steps at the communication points (time repeated)
     rows = []
     for n in range(n_steps):

@@ -2,10 +2,10 @@
 
 libcosim keeps time as integer nanoseconds, so its "1/14 s" step is 71 428 571 ns and
 140 of them end 6e-8 s before 10 s. The first test has both masters use that step,
-h = 71428571e-9 s, with the FMU's internal RK4 step set to h / 100 in both, so that they
-ask the FMU for exactly the same computation; the outputs must then agree to 1e-9 at every
-communication point. The second runs libcosim with the default parameters, where h is no
-multiple of the solver step, against the exact-multiple path.
+h = 71428571e-9 s, with the FMU's internal RK4 step set to h / SUBSTEPS_PER_T in both, so
+that they ask the FMU for exactly the same computation; the outputs must then agree to
+1e-9 at every communication point. The second runs libcosim with the default parameters,
+where h is no multiple of the solver step, against the exact-multiple path.
 
 libcosim aborts the whole process on some FMU errors (e.g. in exitInitializationMode), so
 the second test, which would see such an error if the FMU refused the step, runs libcosim
@@ -27,11 +27,12 @@ from libcosimpy.CosimObserver import CosimObserver
 from libcosimpy.CosimSlave import CosimLocalSlave
 
 from quadcosim.fmu.plant import Plant, resolve
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
 
 STEP_NS = 71_428_571  # libcosim's 1/14 s, in integer nanoseconds
 H = STEP_NS * 1e-9  # the same step in seconds
 N_STEPS = 140  # 10 s (less 6e-8 s)
-SOLVER_STEP = H / 100  # 100 RK4 sub-steps per communication step, as by default
+SOLVER_STEP = H / SUBSTEPS_PER_T  # RK4 sub-steps per communication step, as by default
 
 #: Constant, unequal motor commands [rad/s] (hover is about 654.2 rad/s): the vehicle
 #: climbs about 7 m, yaws by about 2.7 rad, pitches and rolls by up to 0.16 rad and 0.1 rad
@@ -145,12 +146,13 @@ _CHILD = textwrap.dedent("""
 
 
 def test_libcosim_steps_the_default_fmu_at_its_integer_nanosecond_step(fmu_path):
-    """With the default parameters (solver_step = 1/1400 s) libcosim's 1/14 s step of
-    71 428 571 ns is no multiple of the solver step: the FMU takes it anyway (sub-steps
-    split at the solver grid and at the communication points), for all 140 steps, and
-    ends where the exact-multiple path (solver_step = 71 428 571 ns / 100, driven by fmpy
-    at the same communication points) ends: to 1e-9 in pose and velocities and 1e-7 in
-    the motor speeds, the tolerances of docs/model.md (measured: 7e-11 and 7e-9)."""
+    """With the default parameters (solver_step = 1/14 s / SUBSTEPS_PER_T) libcosim's 1/14 s
+    step of 71 428 571 ns is no multiple of the solver step: the FMU takes it anyway
+    (sub-steps split at the solver grid and at the communication points), for all 140
+    steps, and ends where the exact-multiple path (solver_step = 71 428 571 ns /
+    SUBSTEPS_PER_T, driven by fmpy at the same communication points) ends: to 1e-7 in pose
+    and velocities and 1e-4 in every state, the tolerances of docs/model.md (measured:
+    6e-10 and 7e-9)."""
     initial = {"z0": 50.0, "w_init": 650.0,
                **{f"w{i + 1}_cmd": w for i, w in enumerate(COMMANDS)}}
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(fmu_path), str(STEP_NS),
@@ -177,5 +179,5 @@ def test_libcosim_steps_the_default_fmu_at_its_integer_nanosecond_step(fmu_path)
     print("libcosim at the default solver_step against the exact-multiple path:",
           {k: f"{v:.1e}" for k, v in err.items()})
     pose = ["x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi"]
-    assert max(err[k] for k in pose) <= 1e-9, err
-    assert max(err.values()) <= 1e-7, err
+    assert max(err[k] for k in pose) <= 1e-7, err
+    assert max(err.values()) <= 1e-4, err

@@ -16,6 +16,10 @@ T = 1 / 14
 INERTIA = (0.006, 0.009, 0.013)  # unequal, so that the coupling terms matter
 ANGLES = ["psi", "theta", "phi"]
 RATES = ["psi_dot", "theta_dot", "phi_dot"]
+#: The comparison with (14) checks the equations, so the FMU integrates with 100 RK4 steps
+#: per 1/14 s, whose truncation error (below 1e-8 here) is far inside the tolerances; the
+#: accuracy of the default step is the subject of bench/bench_fmu_substeps.py.
+FINE_STEP = T / 100
 
 
 def lagrangian_rhs(moment_body, inertia):
@@ -37,7 +41,8 @@ def test_tumbling_matches_lagrangian_14(fmu_path):
     eta_dot0 = np.array([1.5, -1.0, 0.8])
     params = {"z0": 1e4, "g": 0.0, "tau_motor": 0.0, "Ixx": INERTIA[0], "Iyy": INERTIA[1],
               "Izz": INERTIA[2], "psi0": eta0[0], "theta0": eta0[1], "phi0": eta0[2],
-              "psi_dot0": eta_dot0[0], "theta_dot0": eta_dot0[1], "phi_dot0": eta_dot0[2]}
+              "psi_dot0": eta_dot0[0], "theta_dot0": eta_dot0[1], "phi_dot0": eta_dot0[2],
+              "solver_step": FINE_STEP}
     n_steps = 42  # 3 s
     commands = rng.uniform(300.0, 800.0, size=(n_steps, 4))
     state = np.concatenate([eta0, eta_dot0])

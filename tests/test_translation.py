@@ -101,10 +101,13 @@ def test_moment_signs_move_the_vehicle_as_18_19_say(fmu_path):
 
 
 def test_motor_lag_and_limits(fmu_path):
-    """First-order lag w_dot = (clip(w_cmd) - w) / tau_motor, and thrust never negative."""
+    """First-order lag w_dot = (clip(w_cmd) - w) / tau_motor, and thrust never negative.
+    (Against the exact exponential to 1e-8, so with 100 RK4 steps per 1/14 s: their
+    truncation error on this lag is 5e-10; the default step's accuracy is the subject of
+    bench/bench_fmu_substeps.py.)"""
     tau = 0.05
-    with Plant({"z0": 100.0, "tau_motor": tau, "w_init": 0.0, "w_max": 800.0},
-               fmu=fmu_path) as plant:
+    with Plant({"z0": 100.0, "tau_motor": tau, "w_init": 0.0, "w_max": 800.0,
+                "solver_step": (1 / 14) / 100}, fmu=fmu_path) as plant:
         plant.set_inputs([500.0, 2000.0, -300.0, 800.0])
         plant.step_to(1 / 14)
         w = plant.get(["w1", "w2", "w3", "w4"])

@@ -1019,7 +1019,8 @@ static void read_start_values(void) {
     OK(F.GetReal(I.c, vr, NR, g_start));
     F.FreeInstance(I.c);
     if (!(g_start[VR_k] > 0.0 && g_start[VR_g] > 0.0 && g_start[VR_solver_step] > 0.0 &&
-          fabs(g_start[VR_solver_step] * 100.0 - T_STEP) < 1e-15))
+          fabs(T_STEP / g_start[VR_solver_step] - round(T_STEP / g_start[VR_solver_step])) <
+              1e-9))
         fatal(__LINE__, "unexpected start values: k %g, g %g, solver_step %g", g_start[VR_k],
               g_start[VR_g], g_start[VR_solver_step]);
 }
