@@ -71,7 +71,9 @@ REALS: tuple[Var, ...] = (
     _param("solver_step", "s", T_PAPER / SUBSTEPS_PER_T, 1e-7, 1.0,
            "Fixed RK4 step of Co-Simulation, on the grid startTime + n solver_step (a "
            "communication step that ends off the grid ends with a shorter RK4 step); one "
-           f"fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} RK4 steps"),
+           f"fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} RK4 steps, so the "
+           f"largest communication step is {MAX_SOLVER_STEPS_PER_DOSTEP} solver_step "
+           f"({MAX_SOLVER_STEPS_PER_DOSTEP * T_PAPER / SUBSTEPS_PER_T:.0f} s at the default)"),
     # -- initial state ------------------------------------------------------------------
     _param("x0", "m", 0.0, -1e6, 1e6, "Initial x"),
     _param("y0", "m", 0.0, -1e6, 1e6, "Initial y"),

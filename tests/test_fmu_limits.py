@@ -134,3 +134,14 @@ def test_the_largest_step_is_taken_and_one_solver_step_more_is_not(fmu_path):
         assert plant.in_contact() and plant.get(["z"]) == [0.0]
         with pytest.raises(PlantError, match="longer than the largest step"):
             plant.step((MAX_SUBSTEPS + 1) * hs)
+
+
+def test_the_model_description_states_the_largest_step(fmu_path):
+    """Other tools' users read the limit in modelDescription.xml (solver_step's
+    description), in the numbers that the test above finds in the binary."""
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_path))
+    (solver_step,) = [v for v in md.modelVariables if v.name == "solver_step"]
+    assert f"at most {MAX_SUBSTEPS} RK4 steps" in solver_step.description
+    assert f"({MAX_SUBSTEPS * T / SUBSTEPS:.0f} s at the default)" in solver_step.description
