@@ -60,8 +60,9 @@ def _substeps(dt: float) -> int:
     return math.ceil(dt / HS - 1e-9)
 
 
-def _run(points, params) -> np.ndarray:
-    with Plant({**START, **params}, fmu=_run.fmu) as plant:
+def _run(fmu, points, params) -> np.ndarray:
+    """The state at each communication point, constant COMMANDS from START."""
+    with Plant({**START, **params}, fmu=fmu) as plant:
         plant.set_inputs(COMMANDS)
         rows = []
         for t in points:
@@ -71,39 +72,34 @@ def _run(points, params) -> np.ndarray:
     return np.array(rows)
 
 
-@pytest.fixture(autouse=True)
-def _fmu(fmu_path):
-    _run.fmu = fmu_path
-
-
 def test_a_multiple_step_is_whole_solver_steps_bit_for_bit(fmu_path):
     """At the paper's 1/14 s with the default solver_step the step is SUBSTEPS_PER_T whole
     RK4 steps: it equals, bit for bit, as many communication steps of one solver_step each
     (a spurious short sub-step at a grid point, or sub-steps of h / n instead of
     solver_step, would change the last bits)."""
     n = SUBSTEPS_PER_T
-    one = _run([k * T for k in range(1, 29)], {})
-    many = _run([k * HS for k in range(1, 28 * n + 1)], {})[n - 1::n]
+    one = _run(fmu_path, [k * T for k in range(1, 29)], {})
+    many = _run(fmu_path, [k * HS for k in range(1, 28 * n + 1)], {})[n - 1::n]
     assert np.array_equal(one, many)
 
 
 @pytest.mark.parametrize("dt", [0.001, 0.0123, 71_428_571e-9, 0.3 * HS, 2.5 * HS])
-def test_any_step_agrees_with_the_exact_multiple_path(dt):
+def test_any_step_agrees_with_the_exact_multiple_path(fmu_path, dt):
     """Steps that are no multiple of the default solver_step end where the exact-multiple
     path (solver_step = dt / ceil(dt / default)) ends, within the stated tolerances."""
     points = _points(dt, 10.0 if dt > HS else 0.5)
-    _check(_run(points, {}), _run(points, {"solver_step": dt / _substeps(dt)}),
+    _check(_run(fmu_path, points, {}), _run(fmu_path, points, {"solver_step": dt / _substeps(dt)}),
            f"dt = {dt:.9g} s, {len(points)} steps")
 
 
-def test_a_short_step_and_back_onto_the_grid():
+def test_a_short_step_and_back_onto_the_grid(fmu_path):
     """A step of 0.3 solver_step leaves the FMU between two grid points; the next step,
     ending on the grid, brings it back: afterwards the state is that of one whole step
     within 1e-8 in the pose and 1e-5 in the motor speeds (the split RK4 step differs from
     the whole one only by truncation: measured 4e-10 and 5e-7; a lost or mis-sized
     sub-step of 1 ms moves the motor speeds by about 0.5 rad/s)."""
-    split = _run([0.3 * HS, T, 2 * T], {})
-    whole = _run([T, 2 * T], {})
+    split = _run(fmu_path, [0.3 * HS, T, 2 * T], {})
+    whole = _run(fmu_path, [T, 2 * T], {})
     err = np.abs(split[1:] - whole).max(axis=0)
     print(f"split step: {err[POSE].max():.1e} (pose), {err.max():.1e} (all)")
     assert err[POSE].max() < 1e-8 and err.max() < 1e-5, dict(zip(STATE, err, strict=True))
@@ -111,8 +107,9 @@ def test_a_short_step_and_back_onto_the_grid():
 
 @pytest.mark.parametrize("interval", [0.001, 0.0123, 0.1])
 def test_fmpy_simulate_fmu_at_any_output_interval(fmu_path, interval):
-    """fmpy's simulate_fmu with the default parameters (today's default solver_step) runs
-    10 s at each output interval and agrees with the exact-multiple path."""
+    """fmpy's simulate_fmu with the default parameters runs 10 s at each output interval
+    (0.0123 s: the last step is cut at the stop time) and agrees with the exact-multiple
+    path."""
     start = {**START, **{f"w{i + 1}_cmd": w for i, w in enumerate(COMMANDS)}}
     res = simulate_fmu(str(fmu_path), fmi_type="CoSimulation", start_values=start,
                        output=STATE, stop_time=10.0, output_interval=interval)
@@ -124,6 +121,6 @@ def test_fmpy_simulate_fmu_at_any_output_interval(fmu_path, interval):
     whole = np.isclose(steps, interval, rtol=0, atol=1e-12)
     if not whole[-1]:
         points = points[:-1]
-    exact = _run(points, {"solver_step": interval / n})
+    exact = _run(fmu_path, points, {"solver_step": interval / n})
     got = np.array([[res[name][i + 1] for name in STATE] for i in range(len(points))])
     _check(got, exact, f"output interval {interval} s")
