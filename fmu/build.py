@@ -41,10 +41,13 @@ class BuildError(RuntimeError):
 
 
 def cache_dir() -> Path:
-    """Folder where built FMUs are kept: ``$QUADCOSIM_CACHE_DIR``, else the user cache."""
+    """Folder where built FMUs are kept: ``$QUADCOSIM_CACHE_DIR``, else the user cache.
+
+    Always absolute: the FMU's resource location is a file URI made from it, and a
+    relative one would change meaning with the working folder."""
     env = os.environ.get("QUADCOSIM_CACHE_DIR")
     if env:
-        return Path(env)
+        return Path(env).expanduser().absolute()
     if sys.platform == "darwin":
         return Path.home() / "Library" / "Caches" / "quadcosim"
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")

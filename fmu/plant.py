@@ -40,7 +40,7 @@ class PlantError(RuntimeError):
 
 def unpacked(fmu: str | os.PathLike) -> Path:
     """Extract an FMU once into the cache (keyed by file name), atomically."""
-    fmu = Path(fmu)
+    fmu = Path(fmu).absolute()
     target = cache_dir() / "unpacked" / fmu.stem
     if fmu.parent != cache_dir():  # not a hash-named cache file: key by content too
         st = fmu.stat()

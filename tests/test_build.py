@@ -14,6 +14,7 @@ from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 from quadcosim.fmu import build
+from quadcosim.fmu.plant import Plant
 from quadcosim.fmu.variables import REALS, STATES, T_PAPER
 
 #: fmpy's command line, run with this interpreter (the `fmpy` script may not be on PATH).
@@ -72,6 +73,18 @@ def test_cache_is_reused_and_keyed_by_sources(tmp_path, monkeypatch):
     second = build.build_fmu()
     assert second != first
     assert read_model_description(str(second)).guid != read_model_description(str(first)).guid
+
+
+def test_a_relative_cache_folder_and_fmu_path_work(tmp_path, fmu_path, monkeypatch):
+    """The FMU's resource location is a file URI: a relative cache folder or FMU path,
+    taken as it is, made fmi2Instantiate fail with no message."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("QUADCOSIM_CACHE_DIR", "cache")
+    shutil.copyfile(fmu_path, tmp_path / "Quadrotor.fmu")
+    with Plant({"z0": 1.0}, fmu="Quadrotor.fmu") as plant:
+        plant.step_to(1 / 14)
+        assert plant.get(["z"])[0] < 1.0  # falls: the motors are off
+    assert build.cache_dir() == tmp_path / "cache"
 
 
 def test_concurrent_builds_are_safe(tmp_path):
