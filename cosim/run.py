@@ -10,6 +10,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import proof
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
 
@@ -144,14 +145,6 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
     def peak(name):
         return max((abs(v) for v in data[name]), default=None)
 
-    phases = {}
-    for a, M in (("theta", c.gains().M_theta), ("phi", c.gains().M_phi)):
-        phases[a] = {
-            "T1": _last_violation(t, [abs(v) <= M[1] for v in data[f"{a}_dot"]]),
-            "T2": _last_violation(t, [abs(v) <= M[2] for v in data[f"nu1_{a}"]]),
-            "T3": _last_violation(t, [abs(v) <= M[3] for v in data[f"nu2_{a}"]]),
-            "M": list(M),
-        }
     after = exp.tracking_after if exp else 0.0
     tracking = [herr[i] for i in range(n) if t[i] >= after]
     return {
@@ -171,9 +164,8 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
                  "tau_theta": peak("tau_theta"), "tau_phi": peak("tau_phi"),
                  "tau_psi": peak("tau_psi"), "u": peak("u"),
                  "min_z": min(data["z"], default=None), "max_z": max(data["z"], default=None)},
-        "saturation_time": {f"{a}{i}": T * sum(data[f"sat{i}_{a}"])
-                            for a in ("theta", "phi") for i in range(1, 5)},
-        "proof_phases": phases,
+        # saturation, saturation_time, proof_phases (cosim/proof.py)
+        **proof.analyse(data, {"theta": c.gains().M_theta, "phi": c.gains().M_phi}, c.g, T),
         "wall_time": result.wall_time,
         "realtime_factor": result.realtime_factor,
         "deadline_misses": result.deadline_misses,

@@ -290,10 +290,12 @@ class Expect(_Strict):
     max_abs_theta: Positive | None = None
     max_abs_phi: Positive | None = None
     max_abs_psi: Positive | None = None
+    min_abs_psi: Positive | None = None  # the largest |psi| is at least this (a turn)
     min_z: Finite | None = None
     max_z: Finite | None = None
     tau_within_M1: bool = False  # |tau~_theta| <= M_theta1, |tau~_phi| <= M_phi1 always
-    proof_phases: bool = False  # the bounds of section 3.2 after T1, T2, T3
+    proof_phases: bool = False  # T1, T2, T3 of section 3.2 within their derived bounds
+    saturated_levels: list[Annotated[int, Field(ge=1, le=4)]] = []  # must saturate, both axes
     max_tracking_error: Positive | None = None  # horizontal error after tracking_after
     tracking_after: NonNegative = 0.0
     completes: bool = True  # the run ends without a unit failing

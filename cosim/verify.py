@@ -26,6 +26,13 @@ def _fmt(v) -> str:
     return str(v)
 
 
+def _saturation(st: dict, short: bool = False) -> str:
+    if st["time"] <= 0:
+        return "never saturated"
+    return (f"{st['time']:.3g} s saturated, last at {st['last']:.3g} s" if short else
+            f"{st['time']:.4g} (last at {st['last']:.4g} s)")
+
+
 def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
     """The checks of the scenario's [expect] table against a run's summary."""
     exp = scenario.expect
@@ -58,6 +65,9 @@ def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
         bound = getattr(exp, f"max_abs_{axis}")
         if bound is not None:
             le(f"max |{axis}| [rad]", peak[axis], bound)
+    if exp.min_abs_psi is not None:
+        add("max |psi| reached [rad]", f">= {exp.min_abs_psi:g}", peak["psi"],
+            peak["psi"] is not None and peak["psi"] >= exp.min_abs_psi)
     if exp.min_z is not None:
         add("min z [m]", f">= {exp.min_z:g}", peak["min_z"],
             peak["min_z"] is not None and peak["min_z"] >= exp.min_z)
@@ -67,13 +77,34 @@ def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
     if exp.tau_within_M1:
         for axis, M1 in (("theta", c.M_theta1), ("phi", c.M_phi1)):
             le(f"max |tau~_{axis}| (M_{axis}1) [rad/s^2]", peak[f"tau_{axis}"], M1 + 1e-12)
+    sat = summary.get("saturation", {})
+    for level in exp.saturated_levels:
+        for axis in ("theta", "phi"):
+            st = sat[axis][str(level)]
+            add(f"level {level} of {axis} saturated [s]", "> 0", _saturation(st),
+                st["time"] > 0)
     if exp.proof_phases:
-        horizon = exp.settle_time if exp.settle_time is not None else summary["t_end"] / 2
         for axis, ph in summary["proof_phases"].items():
             M = ph["M"]
-            for key, what in (("T1", f"|{axis}_dot| <= {M[1]:g}"),
-                              ("T2", f"|nu1| <= {M[2]:g}"), ("T3", f"|nu2| <= {M[3]:g}")):
-                le(f"{key} of {axis}: {what} from then on [s]", ph[key], horizon)
+            what = {1: f"|{axis}_dot| <= {M[1]:g}", 2: f"|nu1| <= {M[2]:g}",
+                    3: f"|nu2| <= {M[3]:g}"}
+            for i in (1, 2, 3):
+                key = f"T{i}"
+                measured, bound = ph[key], ph["bound"][key]
+                levels = (i, 4) if i == 3 else (i,)
+                note = "; ".join(f"level {lv} " + _saturation(sat[axis][str(lv)], True)
+                                 for lv in levels)
+                left = ph["left_by"][key]
+                if left is not None and left > 0:
+                    note += f"; left it by {left:.2g} after"
+                checks.append(Check(name, f"{key} of {axis}: {what[i]} reached [s]",
+                                    f"<= {bound:.4g} (derived)",
+                                    f"{_fmt(measured)} ({note})",
+                                    measured is not None and measured <= bound))
+            env = ph["angle_after_T2"]
+            add(f"|{axis}| after T2 within M3 + (|{axis}(T2)| - M3) exp(-(t - T2)) "
+                "[excess, rad]", "<= 0", None if env is None else env["excess"],
+                env is not None and env["excess"] <= 0)
     if exp.max_tracking_error is not None:
         le(f"tracking error after {exp.tracking_after:g} s [m]",
            summary["max_tracking_error"], exp.max_tracking_error)
