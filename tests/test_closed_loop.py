@@ -13,9 +13,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from quadcosim.cosim.controller import ControllerUnit, ManualInputs
+from quadcosim.cosim.controller import ControllerUnit
 from quadcosim.cosim.run import run_scenario
 from quadcosim.cosim.scenario import load
+
+from helpers import J_matrix, W_matrix, coriolis_times_rate, rotation
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 T = 1 / 14
@@ -41,53 +43,159 @@ def test_hover_reaches_and_holds_30_cm():
     assert min(d["z"]) >= 0.0
 
 
-def _ideal_loop(scenario, n_steps):
-    """(18)-(23) integrated with scipy, closed by the same sampled law (a fresh
-    ControllerUnit), with zero-order hold and the loop's one-step delay written out."""
-    c, i = scenario.controller, scenario.initial
-    model = c.model()
-    ctl = ControllerUnit(c.gains(), model, T, modes=dict(c.modes.model_dump()),
-                         manual=ManualInputs(**c.manual.model_dump()))
-    ctl.setup(0.0)
-    m, g = model.m, model.g
+def _law(a, r, p, v, g, M, sign):
+    """(61) (sign = +1, p = y) and (66) (sign = -1, p = x), written out as printed."""
+    s1, s2, s3, s4 = (lambda q, m=m: min(max(q, -m), m) for m in M)
+    v, p = sign * v / g, sign * p / g
+    return -s1(r + s2(a + r + s3(2 * a + r + v + s4(r + 3 * a + 3 * v + p))))
+
+
+class OwnLaw:
+    """The test's own sampled controller: (67) backward differences, (24)-(26), (61),
+    (66) on the errors turned into the yaw frame, and (15) with J and C from
+    tests/helpers.py (J = W^T I W, C eta_dot from the Lagrangian by differences)."""
+
+    def __init__(self, scenario):
+        c = scenario.controller
+        self.c, self.prev, self.g = c, None, c.g
+        self.inertia = (c.Ixx, c.Iyy, c.Izz)
+
+    def __call__(self, pose, ref):
+        c, g = self.c, self.g
+        prev = self.prev if self.prev is not None else pose
+        rates = [(q - q0) / T for q, q0 in zip(pose, prev, strict=True)]  # (67)
+        self.prev = list(pose)
+        x, y, z, psi, th, ph = pose
+        xd, yd, zd, psid, thd, phd = rates
+        xr, yr, zr, psir, vxr, vyr, vzr = ref
+        r1 = -c.a_z1 * (zd - vzr) - c.a_z2 * (z - zr)  # (25)
+        u = (r1 + c.mass * g) / max(math.cos(th) * math.cos(ph), 0.5)  # (24), guarded
+        t_psi = -c.a_psi1 * psid - c.a_psi2 * math.remainder(psi - psir, 2 * math.pi)  # (26)
+        cs, sn = math.cos(psi), math.sin(psi)
+        ex, ey = cs * (x - xr) + sn * (y - yr), -sn * (x - xr) + cs * (y - yr)
+        evx, evy = cs * (xd - vxr) + sn * (yd - vyr), -sn * (xd - vxr) + cs * (yd - vyr)
+        Mt = (c.M_theta1, c.M_theta2, c.M_theta3, c.M_theta4)
+        Mp = (c.M_phi1, c.M_phi2, c.M_phi3, c.M_phi4)
+        t_th = _law(th, thd, ex, evx, g, Mt, -1.0)  # (66)
+        t_ph = _law(ph, phd, ey, evy, g, Mp, 1.0)  # (61)
+        eta, eta_d = np.array([psi, th, ph]), np.array([psid, thd, phd])
+        tau = coriolis_times_rate(eta, eta_d, self.inertia) + \
+            J_matrix(eta, self.inertia) @ np.array([t_psi, t_th, t_ph])  # (15)
+        # the motors hold moments about the body axes, M = W^-T tau at the sample
+        return u, np.linalg.solve(W_matrix(eta).T, tau)
+
+
+def _own_loop(scenario, n_steps):
+    """The plant integrated independently: (13) with the thrust turned by
+    R = Rz(psi) Rx(-phi) Ry(-theta) and (14), J eta_ddot = tau - C eta_dot, with J and C
+    of tests/helpers.py (scipy, tight tolerances), closed by :class:`OwnLaw` with a
+    zero-order hold of the thrust and the body moments (what motors hold) and the
+    loop's one-step delay (the plant holds the hover thrust during the first step)."""
+    i, p = scenario.initial, scenario.plant
+    m, g = p.mass, 9.81
+    inertia = (p.Ixx or 6.228e-3, p.Iyy or 6.228e-3, p.Izz or 1.121e-2)
+    law = OwnLaw(scenario)
     ref = scenario.reference.build()
 
-    def rhs(_t, s, u, tt):
-        x, y, z, psi, th, ph, vx, vy, vz, *_ = s
-        return [vx, vy, vz, s[9], s[10], s[11],
-                -u * math.sin(th) / m,  # (18)
-                u * math.cos(th) * math.sin(ph) / m,  # (19)
-                u * math.cos(th) * math.cos(ph) / m - g,  # (20)
-                tt[0], tt[1], tt[2]]  # (21)-(23)
+    def rhs(_t, s, u, moments):
+        eta, eta_d = s[3:6], s[9:12]
+        tau = W_matrix(eta).T @ moments  # the generalized forces of the held moments
+        acc = rotation(*eta) @ np.array([0.0, 0.0, u]) / m - np.array([0.0, 0.0, g])  # (13)
+        eta_dd = np.linalg.solve(J_matrix(eta, inertia),
+                                 tau - coriolis_times_rate(eta, eta_d, inertia))  # (14)
+        return np.concatenate([s[6:9], eta_d, acc, eta_dd])
 
-    state = [i.x, i.y, i.z, i.psi, i.theta, i.phi, 0, 0, 0, 0, 0, 0]
-    applied = (m * g, (0.0, 0.0, 0.0))  # the controller's initial data: hover thrust
-    poses = [state[:6]]
+    state = np.array([i.x, i.y, i.z, i.psi, i.theta, i.phi, i.vx, i.vy, i.vz,
+                      i.psi_dot, i.theta_dot, i.phi_dot], float)
+    applied = (m * g, np.zeros(3))
+    poses = [state[:6].copy()]
     for k in range(n_steps):
-        ctl.inputs[:] = [*state[:6], *ref(k * T)]
-        ctl.do_step(k, k * T, T)
-        o = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
+        command = law(list(state[:6]), ref(k * T))
         sol = solve_ivp(rhs, (k * T, (k + 1) * T), state, args=applied, method="DOP853",
                         rtol=1e-10, atol=1e-12)
-        state = list(sol.y[:, -1])
-        applied = (o["u"], (o["tau_psi"], o["tau_theta"], o["tau_phi"]))  # used next step
-        poses.append(state[:6])
+        state = sol.y[:, -1]
+        applied = command  # the plant holds it from the next step on
+        poses.append(state[:6].copy())
     return np.array(poses)
 
 
-def test_fmu_loop_matches_an_independent_simulation_of_18_to_23():
-    """The FMU loop (rigid body, motors, (15) in the controller) against the ideal model
-    (18)-(23) under the same sampled law: they differ only by what (15) cancels with
-    rates estimated by (67); the stated bound is 1e-5 (m and rad) over 10 s."""
-    scenario, out = run("hover", "initial.z=0.3", "initial.psi=0.0", "plant.tau_motor=0.0",
-                        stop_time=10.0)
+#: The comparison flight: the throw, tilted by 1.1 rad in pitch at release, pitching back
+#: at 1.1 rad/s (so that the
+#: guard of (24) is active: cos 1.1 = 0.45 < 0.5), with instantaneous motors that have
+#: the headroom never to clip (the oracle has no motors), for 4 s.
+COMPARE = ("initial.theta=1.1", "initial.theta_dot=-1.1", "plant.tau_motor=0.0",
+           "plant.w_max=3000.0", "controller.w_max=3000.0")
+#: The largest FMU-oracle difference (m, rad) over those 4 s that the loop must meet: the
+#: two agree to about 6e-10 (RK4 at T/100 against DOP853, C by differences); removing
+#: C or J from (15), the guard of (24) or sigma3 moves them by 0.1 to 20.
+COMPARE_TOL = 1e-7
+
+
+def _compare():
+    scenario, out = run("throw", *COMPARE, stop_time=4.0)
     fmu = np.array([out.data[v] for v in POSE]).T
-    ideal = _ideal_loop(scenario, scenario.simulation.n_steps)
-    assert fmu.shape == ideal.shape
-    err = np.max(np.abs(fmu - ideal), axis=0)
-    print("largest FMU-ideal differences (x y z psi theta phi):", err)
-    assert err.max() < 1e-5, err
-    assert np.max(np.abs(fmu[:, 0] - fmu[0, 0])) > 0.1  # it moved
+    own = _own_loop(scenario, scenario.simulation.n_steps)
+    d = out.data
+    tilt = np.cos(np.array(d["theta"])) * np.cos(np.array(d["phi"]))
+    return float(np.max(np.abs(fmu - own))), out, tilt
+
+
+def test_fmu_loop_matches_an_independent_controller_and_plant():
+    """The FMU loop (rigid body, motors, ControllerUnit) against the test's own law on
+    the test's own integration of (13)-(14): equal within COMPARE_TOL over a flight in
+    which every saturation level of roll saturates (2 to 4 of pitch) and the tilt starts
+    beyond the guard of (24)."""
+    err, out, tilt = _compare()
+    print("largest FMU-own difference:", err)
+    assert err < COMPARE_TOL
+    assert tilt.min() < 0.5  # the guard acts
+    sat = out.summary["saturation"]
+    assert all(sat["phi"][str(i)]["time"] > 0 for i in (1, 2, 3, 4))
+    assert all(sat["theta"][str(i)]["time"] > 0 for i in (2, 3, 4))
+
+
+def _zero_coriolis(tr, eta_dot, model):
+    return (0.0, 0.0, 0.0)
+
+
+def _identity_J(tr, model):
+    return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _no_guard(post_init):
+    def patched(self):
+        post_init(self)
+        self.min_tilt_cos = 1e-9
+    return patched
+
+
+def _sigma3_removed(sat):
+    return lambda s, M: s if M == 0.2 else sat(s, M)
+
+
+#: What each break-it test removes from the flown law, and how (the controller module's
+#: functions are looked up at call time, so patching them changes the running law).
+BREAKS = {
+    "C of (15)": ("_coriolis", lambda ctl: _zero_coriolis),
+    "J of (15)": ("_J", lambda ctl: _identity_J),
+    "guard of (24)": ("guard", None),
+    "sigma3 of (61) and (66)": ("sat", lambda ctl: _sigma3_removed(ctl.sat)),
+}
+
+
+@pytest.mark.parametrize("what", sorted(BREAKS))
+def test_the_comparison_fails_when_the_flown_law_loses(what, monkeypatch):
+    from quadcosim.cosim import controller as ctl
+
+    name, make = BREAKS[what]
+    if name == "guard":
+        monkeypatch.setattr(ctl.ControllerUnit, "__post_init__",
+                            _no_guard(ctl.ControllerUnit.__post_init__))
+    else:
+        monkeypatch.setattr(ctl, name, make(ctl))
+    err, *_ = _compare()
+    print(what, "removed: largest FMU-own difference:", err)
+    assert err > 100 * COMPARE_TOL
 
 
 def test_commands_lag_the_samples_by_one_step():
@@ -128,17 +236,14 @@ def test_converges_from_random_offsets_with_the_proofs_bounds(x, y, z, psi, thet
     # |tau~_theta|, |tau~_phi| <= M1 always
     assert max(abs(v) for v in d["tau_theta"]) <= c.M_theta1
     assert max(abs(v) for v in d["tau_phi"]) <= c.M_phi1
-    # after T1, T2, T3: |a_dot| <= M2, |a| <= M3 (via |nu1| <= M3), |nu2| <= M4
+    # T1, T2, T3 within the bounds derived from the start (docs/proof.md), and after T2
+    # the angle within the envelope that |nu1| <= M3 gives (the printed |a| <= M3 is
+    # only its limit)
     for a in ("theta", "phi"):
         ph = s["proof_phases"][a]
-        M2, M3, M4 = ph["M"][1:]
-        assert None not in (ph["T1"], ph["T2"], ph["T3"])
-        assert max(ph["T1"], ph["T2"], ph["T3"]) < 30.0
-        t = np.array(d["time"])
-        assert np.all(np.abs(np.array(d[f"{a}_dot"]))[t >= ph["T1"]] <= M2)
-        assert np.all(np.abs(np.array(d[f"nu1_{a}"]))[t >= ph["T2"]] <= M3)
-        assert np.all(np.abs(np.array(d[a]))[t >= ph["T2"]] <= M3 + 0.05 * M3)
-        assert np.all(np.abs(np.array(d[f"nu2_{a}"]))[t >= ph["T3"]] <= M4)
+        for i in (1, 2, 3):
+            assert ph[f"T{i}"] is not None and ph[f"T{i}"] <= ph["bound"][f"T{i}"], ph
+        assert ph["angle_after_T2"]["excess"] <= 0.0
 
 
 def test_large_offsets_saturate_and_still_converge():

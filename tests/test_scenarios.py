@@ -52,7 +52,7 @@ def read_csv(path: Path) -> tuple[list[str], list[list[float]]]:
 def test_the_scenarios_are_shipped():
     assert {p.stem for p in SCENARIO_FILES} == {
         "hover", "tracking", "paper-gains", "gust", "uncertain-mass", "noisy-sensor",
-        "manual-yaw", "robust-hover"}
+        "manual-yaw", "robust-hover", "throw", "far"}
     for p in SCENARIO_FILES:
         assert load(p).expect is not None, f"{p.name} has no [expect] table"
 
@@ -102,10 +102,8 @@ BROKEN = {
     "hover": (["controller.a_z2=0.05"], "settle time (within 0.02 m, 0.01 rad) [s]", set()),
     # one turn in 8 s instead of 30 s: the lag behind the circle grows far above 8 cm
     "tracking": (["reference.trajectory.period=8"], "tracking error after 15 s [m]", set()),
-    # the two inner saturations 200 times narrower: x converges too slowly, and nu2 of
-    # pitch stays outside M_theta4 (the proof's phase T3 is never reached)
-    "paper-gains": (SLOW_NU, "tracking error after 20 s [m]",
-                    {"T3 of theta: |nu2| <= 0.0005 from then on [s]"}),
+    # the two inner saturations 200 times narrower: x and y converge too slowly
+    "paper-gains": (SLOW_NU, "tracking error after 20 s [m]", set()),
     # a gust four times as strong pushes the vehicle about 3 m away instead of 0.6 m
     "gust": ([GUST_X4], "tracking error after 0 s [m]", set()),
     # 44 percent heavier than the model: the altitude offset dm g / a_z2 exceeds 15 cm
@@ -116,6 +114,13 @@ BROKEN = {
     # = 0.93 m leaves the 0.85 m band
     "robust-hover": (["plant.mass=0.9"], "final position error [m]",
                      {"settle time (within 0.02 m horizontally, 0.85 m in z, 0.01 rad) [s]"}),
+    # motors twice as slow (40 ms): the law's torque reaches the rate later than the
+    # double integrator of (23) allows, so phase 1 of pitch outlasts its derived bound
+    "throw": (["plant.tau_motor=0.04"], "T1 of theta: |theta_dot| <= 1 reached [s]",
+              {"settle time (within 0.02 m, 0.01 rad) [s]"}),
+    # the outer level half as wide: the approach at g M4 is half as fast
+    "far": (["controller.M_theta4=0.05", "controller.M_phi4=0.05"],
+            "settle time (within 0.02 m, 0.01 rad) [s]", set()),
     # a yaw loop 40 times softer: psi is not back within 0.01 rad by t = 22 s
     "manual-yaw": (["controller.a_psi2=0.1"], "settle time (within 0.02 m, 0.01 rad) [s]",
                    set()),
@@ -316,7 +321,8 @@ def test_run_writes_csv_summary_and_figures(tmp_path, fmu_path):
     assert summary["status"] == "completed" and summary["t_end"] == 2.0
     assert summary["steps"] == 28
     assert set(summary["proof_phases"]) == {"theta", "phi"}
-    assert set(summary["proof_phases"]["theta"]) == {"T1", "T2", "T3", "M"}
+    assert {"T1", "T2", "T3", "M", "bound"} <= set(summary["proof_phases"]["theta"])
+    assert set(summary["saturation"]["phi"]) == {"1", "2", "3", "4"}
 
     for name in ("fig4.png", "fig5.png"):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
