@@ -15,9 +15,10 @@ pitch        x_ddot = -g theta, (65);        (66)                  x, x_dot, the
              theta_ddot = tau_theta~, (64)                         theta_dot
 ===========  ==============================  ====================  =====================
 
-The linear feedback of (61) and (66) is *derived* here by evaluating the nested law as
-printed with every sigma the identity; it places the four poles of roll and of pitch at
-s = -1, i.e. (s + 1)^4, whatever g is.
+The linear feedback of (61) and (66) is *derived* here by evaluating the law that the
+controller flies, ``controller.nested_saturation``, with every level unsaturated
+(M -> infinity, every sigma the identity); it places the four poles of roll and of pitch
+at s = -1, i.e. (s + 1)^4, whatever g is.
 
 The sampled loop (:func:`discrete_loops`) is the one the co-simulation runs:
 
@@ -43,6 +44,8 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
+
+from . import controller
 
 __all__ = [
     "LOOPS",
@@ -72,40 +75,27 @@ _LINEAR_GAINS = ("a_z1", "a_z2", "a_psi1", "a_psi2")
 _DEADBEAT = 1e-12  # |z| below this is a pole at the origin (deadbeat): no damping defined
 
 
-def _identity(s: float, M: float) -> float:
-    return s
+#: Saturation levels that never bind: with them every sigma_i of figure 3 is the identity
+#: (``controller.sat(s, inf)`` is s), so the flown law is its own linearisation.
+_UNSATURATED = (math.inf,) * 4
 
 
-def _clip(s: float, M: float) -> float:
-    """sigma_i of figure 3."""
-    return min(max(s, -M), M)
+def _roll_law(y: float, y_dot: float, phi: float, phi_dot: float, g: float) -> float:
+    """tau~_phi of (61) as the controller flies it (``controller.nested_saturation``,
+    sign +1), every level unsaturated."""
+    return controller.nested_saturation(phi, phi_dot, y, y_dot, g, _UNSATURATED, 1.0)
 
 
-def _tau_phi_61(y: float, y_dot: float, phi: float, phi_dot: float, g: float,
-                M: tuple[float, float, float, float],
-                sigma: Callable[[float, float], float] = _clip) -> float:
-    """The roll law (61), as printed."""
-    s1, s2, s3, s4 = (lambda v, Mi=Mi: sigma(v, Mi) for Mi in M)
-    return -s1(phi_dot + s2(phi + phi_dot
-                            + s3(2 * phi + phi_dot + y_dot / g
-                                 + s4(phi_dot + 3 * phi + 3 * y_dot / g + y / g))))
-
-
-def _tau_theta_66(x: float, x_dot: float, theta: float, theta_dot: float, g: float,
-                  M: tuple[float, float, float, float],
-                  sigma: Callable[[float, float], float] = _clip) -> float:
-    """The pitch law (66), as printed."""
-    s1, s2, s3, s4 = (lambda v, Mi=Mi: sigma(v, Mi) for Mi in M)
-    return -s1(theta_dot + s2(theta + theta_dot
-                              + s3(2 * theta + theta_dot - x_dot / g
-                                   + s4(theta_dot + 3 * theta - 3 * x_dot / g - x / g))))
+def _pitch_law(x: float, x_dot: float, theta: float, theta_dot: float, g: float) -> float:
+    """tau~_theta of (66) as the controller flies it (sign -1), every level unsaturated."""
+    return controller.nested_saturation(theta, theta_dot, x, x_dot, g, _UNSATURATED, -1.0)
 
 
 def _linearise(law: Callable[..., float], g: float) -> np.ndarray:
-    """K with law(state) = -K state when every sigma is the identity (the law is then
-    linear, so evaluating it on the unit vectors gives its coefficients exactly)."""
-    inf4 = (math.inf,) * 4
-    return np.array([-law(*e, g, inf4, _identity) for e in np.eye(4)])
+    """K with law(state) = -K state when every sigma is the identity (M -> infinity: the
+    law is then linear, so evaluating it on the unit vectors gives its coefficients
+    exactly)."""
+    return np.array([-law(*e, g) for e in np.eye(4)])
 
 
 @dataclass(frozen=True)
@@ -168,8 +158,8 @@ def _loops(gains: Mapping[str, float], mass: float, g: float) -> dict[str, _Loop
 
     B4 = np.array([[0.0], [0.0], [0.0], [1.0]])
     C4 = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-    k_roll = _linearise(_tau_phi_61, g)
-    k_pitch = _linearise(_tau_theta_66, g)
+    k_roll = _linearise(_roll_law, g)
+    k_pitch = _linearise(_pitch_law, g)
     return {
         "roll": _Loop("roll", chain4(g), B4, C4, k_roll[0::2], k_roll[1::2],
                       ("y", "y_dot", "phi", "phi_dot"), "tau_phi", "y_d"),

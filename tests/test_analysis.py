@@ -152,6 +152,46 @@ def test_linear_feedback_is_61_and_66_expanded_by_hand():
     np.testing.assert_allclose(K["yaw"], [PP["a_psi2"], PP["a_psi1"]])
 
 
+def test_the_law_analysed_is_the_law_flown():
+    """The linear feedback is that of ControllerUnit's own law: for random states within
+    every level's linear range, the flown tau~ (the unit's output) equals -K state."""
+    from quadcosim.cosim.controller import ControllerUnit, Gains, Model
+
+    K = analysis.linear_feedback(PP, MASS, g=G)
+    big = (1e6, 5e5, 2e5, 1e5)  # no level binds
+    ctl = ControllerUnit(Gains(1.0, 1.0, 1.0, 1.0, big, big), Model(g=G), T=1 / 14)
+    rng = np.random.default_rng(66)
+    for _ in range(20):
+        x, y, th, ph, xd, yd, thd, phd = rng.uniform(-0.5, 0.5, 8)
+        ctl.setup(0.0)
+        T = ctl.T
+        # two samples so that (67) gives the rates exactly (constant-rate motion)
+        ctl.inputs[:] = [x - xd * T, y - yd * T, 1.0, 0.0, th - thd * T, ph - phd * T,
+                         0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        ctl.do_step(0, 0.0, T)
+        ctl.inputs[:] = [x, y, 1.0, 0.0, th, ph, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        ctl.do_step(1, T, T)
+        out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
+        assert out["tau_phi"] == pytest.approx(-K["roll"] @ [y, yd, ph, phd], abs=1e-9)
+        assert out["tau_theta"] == pytest.approx(-K["pitch"] @ [x, xd, th, thd], abs=1e-9)
+
+
+def test_the_analysis_follows_a_change_of_the_flown_law(monkeypatch):
+    """analysis linearises controller.nested_saturation itself: change the flown law
+    (an extra -a in tau~) and the poles move off (s+1)^4."""
+    from quadcosim.cosim import controller
+
+    real = controller.nested_saturation
+
+    def changed(angle, rate, pos, vel, g, M, sign, out=None):
+        return real(angle, rate, pos, vel, g, M, sign, out) - controller.sat(angle, M[1])
+
+    monkeypatch.setattr(controller, "nested_saturation", changed)
+    loops = analysis.continuous_loops(PP, MASS, g=G)
+    coeffs = np.poly(np.asarray(loops["roll"].A))
+    assert not np.allclose(coeffs, [1, 4, 6, 4, 1], atol=1e-6)
+
+
 def test_altitude_and_yaw_are_29_and_30():
     loops = analysis.continuous_loops(PAPER, MASS)
     a1, a2 = PAPER["a_z1"], PAPER["a_z2"]
