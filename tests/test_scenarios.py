@@ -152,6 +152,14 @@ def test_an_override_breaks_the_scenario_on_the_right_criterion(name, fmu_path):
     assert set(failed) == {criterion} | also, f"{name} with {overrides}: failed {failed}"
 
 
+def test_manual_yaw_checks_that_the_pilot_turned_the_vehicle(fmu_path):
+    """With yaw left automatic the pilot's input does nothing: psi stays at psi_d and the
+    turn that tau~_psi = +-0.05 for 2.5 s each predicts (0.3125 rad) is not reached."""
+    failed, _ = failing(SCENARIOS / "manual-yaw.toml", ["controller.modes.yaw=auto"],
+                        fmu_path)
+    assert failed == ["max |psi| reached [rad]"]
+
+
 def test_verify_of_a_broken_scenario_exits_1_with_a_fail_line(tmp_path, fmu_path):
     junit = tmp_path / "verify.xml"
     proc = cli("verify", SCENARIOS / "hover.toml", "--set", "controller.a_z2=0.05",
