@@ -173,3 +173,36 @@ def test_horizontal_errors_are_taken_in_the_yaw_frame():
     out = _sample(ctl, (0.0, 0.1, 0.3, psi, 0.0, 0.0), ref=(0.0, 0.0, 0.3, psi, 0, 0, 0))
     assert abs(out["tau_phi"]) < 1e-12
     assert out["tau_theta"] > 0  # +x error in the yaw frame: pitch up to fly back, (18)
+
+
+def test_W_is_singular_at_roll_pi_2_not_at_pitch_pi_2():
+    """The plant's Rz(psi) Rx(-phi) Ry(-theta): det W = -cos(phi) whatever theta (the
+    text's Z-Y-X sequence would make it singular at |theta| = pi/2 instead); the
+    controller's W and J are those of tests/helpers.py, built from the rotation."""
+    from helpers import W_matrix
+
+    rng = np.random.default_rng(13)
+    inertia = (C.Model.Ixx, C.Model.Iyy, C.Model.Izz)
+    for _ in range(20):
+        psi, theta, phi = rng.uniform(-1.5, 1.5, 3)
+        W = np.array(C.W_matrix(theta, phi))
+        np.testing.assert_allclose(W, W_matrix([psi, theta, phi]), atol=1e-15)
+        assert np.linalg.det(W) == pytest.approx(-math.cos(phi), abs=1e-12)
+        np.testing.assert_allclose(np.array(C.J_matrix(theta, phi, C.Model())),
+                                   J_matrix([psi, theta, phi], inertia), atol=1e-15)
+    assert abs(np.linalg.det(np.array(C.W_matrix(math.pi / 2, 0.3)))) > 0.9
+    assert abs(np.linalg.det(np.array(C.W_matrix(0.3, math.pi / 2)))) < 1e-15
+
+
+def test_saturation_levels_are_numbered_as_the_Ms_1_to_4():
+    """sigma_i is bounded by M_i for i = 1..4 (the text's "i = 0, 1, ..." is off by
+    one): at rest and level, 0.5 g metres away, nu3 = 0.5 > M4 saturates level 4 alone
+    (sigma4 = 0.1 then leaves every inner argument within its M)."""
+    Ms = (2.0, 1.0, 0.2, 0.1)
+    ctl = C.ControllerUnit(C.Gains(1.0, 1.0, 1.0, 1.0, Ms, Ms), C.Model(g=G), T=1 / 14)
+    ctl.setup(0.0)
+    ctl.inputs[:] = [0.0, 0.5 * G, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    ctl.do_step(0, 0.0, 1 / 14)
+    out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
+    assert [out[f"sat{i}_phi"] for i in range(1, 5)] == [0.0, 0.0, 0.0, 1.0]
+    assert out["tau_phi"] == pytest.approx(-0.1)  # -sigma1(sigma2(sigma3(0.1)))
