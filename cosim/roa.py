@@ -135,7 +135,17 @@ def main(argv: list[str] | None = None) -> int:
     if not (folder / "runs.csv").is_file():
         print(f"roa: {folder}: no runs.csv (run the sweep first)", file=sys.stderr)
         return 2
-    axes, rows = read_table(folder)
+    try:
+        axes, rows = read_table(folder)
+        if not rows or not 1 <= len(axes) <= 2:
+            raise ValueError(f"{len(rows)} runs over {len(axes)} axes (1 or 2 needed)")
+        classified = [classify(r) for r in rows]
+        for r in rows:
+            [float(r[a]) for a in axes]
+    except (KeyError, ValueError, csv.Error) as e:
+        print(f"roa: {folder / 'runs.csv'}: not a sweep table of one or two numeric axes "
+              f"({e})", file=sys.stderr)
+        return 2
     (folder / "roa.md").write_text(table_md(axes, rows))
     draw(axes, rows, folder / "roa.png", a.M4)
     if len(axes) == 1:
@@ -145,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                                strict=True) if v >= 4])
         print(f"settle time = {c0:.2f} s + {k:.4f} s/m x distance (from 4 m on); "
               f"1/(g M4) = {1 / (9.81 * a.M4):.4f} s/m")
-    n = sum(classify(r)["recovered"] for r in rows)
+    n = sum(c["recovered"] for c in classified)
     print(f"{n} of {len(rows)} recovered; wrote {folder / 'roa.md'}, {folder / 'roa.png'}")
     return 0
 
