@@ -1,6 +1,8 @@
-"""The closed loop on the FMU plant: hover, an independent simulation of (18)-(23) with the
-same sampled law, the one-step delay, convergence and the proof's bounds from random
-offsets, tracking, uncertain mass."""
+"""The closed loop on the FMU plant: hover; the FMU loop against the test's own
+controller on the test's own integration of (13)-(14), and that comparison failing when
+the flown law loses C or J of (15), the guard of (24) or a saturation level; the
+one-step delay; convergence and the proof's bounds from random offsets; tracking;
+uncertain mass."""
 
 from __future__ import annotations
 

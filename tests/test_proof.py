@@ -173,3 +173,14 @@ def test_verify_shows_a_vacuous_phase_and_the_saturation_times():
     assert "level 1 never saturated" in line
     line = next(ln for ln in table.splitlines() if "T3 of phi" in ln)
     assert "level 4 8." in line and "s saturated, last at" in line
+
+
+def test_saturated_levels_fails_for_a_level_that_never_saturated():
+    """far saturates level 4 only: asking for level 3 fails on both axes."""
+    s = load(SCENARIOS / "far.toml", ["expect.saturated_levels=[3, 4]"])
+    out = run_scenario(s, progress=False, figures=False)
+    checks = {c.name: c for c in evaluate(s, out.summary)}
+    for axis in ("theta", "phi"):
+        assert not checks[f"level 3 of {axis} saturated [s]"].passed
+        assert checks[f"level 3 of {axis} saturated [s]"].actual == "never saturated"
+        assert checks[f"level 4 of {axis} saturated [s]"].passed
