@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
+from .system import record_columns
 
 #: results.csv: column -> "unit.variable". SI units, the paper's frame (z up).
 #: u and tau_* are the controller's inputs of (24)-(26), (61), (66): thrust [N] and
@@ -198,15 +199,29 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    recorder = Recorder(out / "results.csv" if out else None,
+    declared = bool(scenario.connections)
+    columns = record_columns(units, connections, declared, COLUMNS)
+    recorder = Recorder(out / "results.csv" if out else None, columns=columns,
                         flush_every=1 if realtime else 50)
     obs: list[Observer] = [recorder, *(observers or [])]
+    summary_recorder = None
+    if declared:  # what the summary reads, where the declared system has it (memory only)
+        by_name = {u.name: u for u in units}
+        extra = {k: ref for k, ref in COLUMNS.items() if k not in columns
+                 and ref.partition(".")[2] in getattr(by_name.get(ref.partition(".")[0]),
+                                                     "OUTPUTS", ())}
+        summary_recorder = Recorder(None, columns=extra)
+        obs.append(summary_recorder)
     n = scenario.simulation.n_steps
     if progress is not False:
         obs.append(Progress(n, float(T), enabled=progress))
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
-    summary = summarize(recorder.data, scenario, result)
+    data = recorder.data
+    if summary_recorder is not None:  # absent quantities are NaN in the summary
+        n_rows = len(data["time"])
+        data = {**{k: [math.nan] * n_rows for k in COLUMNS}, **summary_recorder.data, **data}
+    summary = summarize(data, scenario, result)
     files = []
     if out is not None:
         files.append(out / "results.csv")

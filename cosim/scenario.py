@@ -12,7 +12,15 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from quadcosim.fmu.variables import REALS as FMU_REALS
 
@@ -299,6 +307,23 @@ class Expect(_Strict):
     completes: bool = True  # the run ends without a unit failing
 
 
+class UnitSection(_Strict):
+    """``[units.NAME]``: an FMI 2.0 co-simulation FMU as a unit (a built-in name replaces
+    the built-in unit)."""
+
+    fmu: str = Field(min_length=1)  # relative to the scenario file
+    parameters: dict[str, bool | int | Finite | str] = {}  # start values by variable name
+
+
+class ConnectionSection(_Strict):
+    """``[[connections]]``: from = "unit.output", to = "unit.input"."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    from_: str = Field(alias="from", pattern=r"^[^.\s]+\.\S+$")
+    to: str = Field(pattern=r"^[^.\s]+\.\S+$")
+
+
 class Scenario(_Strict):
     name: str = ""
     description: str = ""
@@ -311,6 +336,12 @@ class Scenario(_Strict):
     disturbance: DisturbanceSection = DisturbanceSection()
     script: list[ScriptEvent] = []
     expect: Expect | None = None
+    units: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], UnitSection] = {}
+    connections: list[ConnectionSection] = []
+    #: the folder that [units] FMU paths are relative to (the scenario file's)
+    _base_dir: Path | None = PrivateAttr(default=None)
+    #: warnings found when the system was checked (unconnected inputs)
+    _warnings: list[str] = PrivateAttr(default_factory=list)
 
     # ---- the system it describes ---------------------------------------------------
     def fmu_params(self) -> dict[str, float]:
@@ -326,7 +357,15 @@ class Scenario(_Strict):
         return p
 
     def build(self, fmu=None):
-        """(units, connections) of the closed loop."""
+        """(units, connections) of the closed loop: the built-in units wired as always, or
+        the scenario's [units] and [[connections]] (see :mod:`quadcosim.cosim.system`)."""
+        from .system import build_system
+
+        system = build_system(self, fmu=fmu)
+        return system.units, system.connections
+
+    def builtin_units(self, fmu=None):
+        """(units, connections): the built-in units and their default wiring."""
         T = self.simulation.T
         c = self.controller
         plant = PlantUnit(self.fmu_params(), fmu=fmu)
@@ -446,11 +485,13 @@ def load(path: str | Path, overrides: list[str] | None = None,
     except UnicodeDecodeError as e:
         raise ScenarioError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start})"]) \
             from None
-    return loads(text, source, overrides, stop_time=stop_time, name=path.stem)
+    return loads(text, source, overrides, stop_time=stop_time, name=path.stem,
+                 base_dir=path.parent)
 
 
 def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = None, *,
-          stop_time: float | None = None, name: str | None = None) -> Scenario:
+          stop_time: float | None = None, name: str | None = None,
+          base_dir: str | Path | None = None) -> Scenario:
     """Validate a scenario given as TOML text (``source`` names it in the errors; ``name``
     is used when the text has none)."""
     try:
@@ -470,6 +511,14 @@ def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = N
     if problems:
         raise ScenarioError([f"{source}: key 'controller.{key}': {msg}"
                              for key, msg in problems])
+    scenario._base_dir = Path(base_dir) if base_dir is not None else None
+    if scenario.units or scenario.connections:  # [units], [[connections]]: check them now
+        from .system import SystemError_, build_system
+
+        try:
+            build_system(scenario)
+        except SystemError_ as e:
+            raise ScenarioError([f"{source}: {line}" for line in e.lines]) from None
     return scenario
 
 

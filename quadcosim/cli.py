@@ -7,6 +7,8 @@ import sys
 
 
 def _fmu_build(args: argparse.Namespace) -> int:
+    if args.controller:
+        return _fmu_build_controller(args)
     from quadcosim.fmu import BuildError, build_fmu
 
     try:
@@ -16,6 +18,68 @@ def _fmu_build(args: argparse.Namespace) -> int:
         return 1
     print(path)
     return 0
+
+
+def _fmu_build_controller(args: argparse.Namespace) -> int:
+    from quadcosim.cosim.controller_fmu import build_controller_fmu
+
+    if args.sources_only:
+        print("quadcosim fmu build: --sources-only is for the plant; the controller FMU is "
+              "Python", file=sys.stderr)
+        return 2
+    try:
+        path = build_controller_fmu(args.output or "Controller.fmu")
+    except OSError as e:
+        print(f"quadcosim fmu build: {args.output}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+def _ssp_export(args: argparse.Namespace) -> int:
+    from quadcosim.cosim.ssp import SspError, export_scenario
+
+    scenario = _load(args.scenario, args)
+    if scenario is None:
+        return 2
+    try:
+        path = export_scenario(scenario, args.output)
+    except SspError as e:
+        print(f"quadcosim ssp export: {args.scenario}: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"quadcosim ssp export: {args.output}: {e.strerror or e}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
+def _run_ssp(args: argparse.Namespace) -> int:
+    from quadcosim.cosim.ssp import SspError, run_ssp
+
+    for flag in ("set", "mavlink"):
+        if getattr(args, flag, None):
+            print(f"quadcosim: --{flag} is for scenario files, not SSP archives",
+                  file=sys.stderr)
+            return 2
+    from pathlib import Path
+
+    out = args.out or f"results/{Path(args.scenario).stem}"
+    try:
+        result, _summary, _data, files = run_ssp(
+            args.scenario, out, stop_time=args.stop_time, realtime=args.realtime,
+            progress=False if args.no_progress else None)
+    except SspError as e:
+        print(f"quadcosim: {e}", file=sys.stderr)
+        return 2
+    r = result
+    print(f"{Path(args.scenario).name}: {r.status} at t = {r.t_end:.3f} s ({r.steps} steps, "
+          f"{r.wall_time:.2f} s wall, real-time factor {r.realtime_factor:.1f})")
+    if r.status == "failed":
+        print(f"quadcosim: {r.reason}", file=sys.stderr)
+    for f in files:
+        print(f"  wrote {f}")
+    return {"completed": 0, "failed": 1}.get(r.status, 130)
 
 
 def _fmu_info(args: argparse.Namespace) -> int:
@@ -45,9 +109,13 @@ def _load(path, args):
 def _run(args: argparse.Namespace) -> int:
     from quadcosim.cosim.run import run_scenario
 
+    if args.scenario.lower().endswith(".ssp"):
+        return _run_ssp(args)
     scenario = _load(args.scenario, args)
     if scenario is None:
         return 2
+    for warning in scenario._warnings:
+        print(f"quadcosim: warning: {warning}", file=sys.stderr)
     out = args.out or f"results/{scenario.name}"
     realtime = args.realtime
     observers = []
@@ -266,12 +334,26 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--sources-only", action="store_true",
                    help="write a source FMU without a binary, for other platforms")
     b.add_argument("--force", action="store_true", help="rebuild even if cached")
+    b.add_argument("--controller", action="store_true",
+                   help="build the controller (with its reference and sensor) as an FMU "
+                        "instead, with pythonfmu: Controller.fmu by default")
     b.set_defaults(func=_fmu_build)
     i = fsub.add_parser("info", help="list the FMU's variables")
     i.set_defaults(func=_fmu_info)
 
-    r = sub.add_parser("run", help="run a scenario: results.csv, summary.json, figures")
-    r.add_argument("scenario", help="a scenario file (TOML), e.g. scenarios/hover.toml")
+    x = sub.add_parser("ssp", help="SSP 1.0 archives of a scenario's loop")
+    xsub = x.add_subparsers(dest="ssp_command", required=True, metavar="ACTION")
+    xe = xsub.add_parser("export", help="write the scenario's units and connections as an "
+                                        "SSP (the FMUs, parameters, default experiment)")
+    xe.add_argument("scenario", help="a scenario file (TOML)")
+    xe.add_argument("-o", "--output", required=True, metavar="FILE.ssp", help="the archive")
+    xe.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
+    xe.set_defaults(func=_ssp_export)
+
+    r = sub.add_parser("run", help="run a scenario: results.csv, summary.json, figures; or "
+                                   "an SSP archive of co-simulation FMUs")
+    r.add_argument("scenario", help="a scenario file (TOML), e.g. scenarios/hover.toml, or an "
+                                    "SSP archive (FILE.ssp)")
     r.add_argument("--out", metavar="DIR", help="output folder (default results/NAME)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario key, e.g. --set controller.a_z1=3 (repeatable)")
