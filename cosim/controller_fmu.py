@@ -232,6 +232,8 @@ def build_controller_fmu(output: str | Path) -> Path:
         script = Path(tmp) / "quadcosim_controller.py"
         script.write_text(_SCRIPT)
         tmp_fmu = Path(tmp) / "Controller.fmu"
+        # a controller FMU that ran in this process left its own copy of the module
+        sys.modules.pop(script.stem, None)
         try:
             FmuBuilder.build_FMU(script, dest=tmp_fmu)
         finally:  # the builder imports the script from its folder: leave no trace

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import tempfile
 import zipfile
 from collections.abc import Mapping
@@ -88,6 +89,16 @@ def _start(v):
     if v.type == "String":
         return s or ""
     return float(s) if s is not None else 0.0
+
+
+def _forget_pythonfmu_module(unzipdir: Path) -> None:
+    """An FMU made with pythonfmu (0.7) imports its slave module into the hosting Python
+    and, once freed, leaves a husk of it in sys.modules: the next instance of an FMU with
+    that module name, in the same process, then fails to instantiate. Forget the module
+    before instantiating, so that the FMU imports its own."""
+    marker = unzipdir / "resources" / "slavemodule.txt"
+    if marker.is_file():
+        sys.modules.pop(marker.read_text().strip(), None)
 
 
 class FmuUnit:
@@ -183,6 +194,7 @@ class FmuUnit:
         cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
         self._callbacks = cb  # kept alive while the instance exists
+        _forget_pythonfmu_module(target)
         s = self._slave
         try:
             s.instantiate(callbacks=cb)

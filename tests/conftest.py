@@ -30,3 +30,19 @@ def hover_speed(params: dict | None = None) -> float:
 @pytest.fixture(scope="session")
 def fmu_path():
     return build_fmu()
+
+
+@pytest.fixture(scope="session")
+def controller_fmu(tmp_path_factory):
+    """The built-in controller packaged as an FMU (built once per session)."""
+    from quadcosim.cosim.controller_fmu import build_controller_fmu
+
+    return build_controller_fmu(tmp_path_factory.mktemp("controller-fmu") / "Controller.fmu")
+
+
+@pytest.fixture(scope="session")
+def pd_fmu(tmp_path_factory):
+    """A plain PD hover controller that the project did not make (pythonfmu)."""
+    from fmus import build_pd_fmu
+
+    return build_pd_fmu(tmp_path_factory.mktemp("pd-fmu"))
