@@ -185,3 +185,15 @@ def libcosim_ssp(ssp, n):
     ex.add_observer(obs)
     ok = ex.step(n)
     return [ok, ex.status().current_time, obs.last_real_values(plant, resolve(list(POSE)))]
+
+
+def run_ssp_twice(ssp):
+    """The same SSP run twice in one process: both runs' final pose."""
+    from quadcosim.cosim.ssp import run_ssp
+
+    out = []
+    for _ in range(2):
+        result, _, data, _ = run_ssp(ssp, None, progress=False)
+        assert result.status == "completed", result.reason
+        out.append([data[v][-1] for v in POSE])
+    return out
