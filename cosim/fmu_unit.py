@@ -91,14 +91,21 @@ def _start(v):
     return float(s) if s is not None else 0.0
 
 
-def _forget_pythonfmu_module(unzipdir: Path) -> None:
+def _forget_pythonfmu_module(unzipdir: Path) -> bool:
     """An FMU made with pythonfmu (0.7) imports its slave module into the hosting Python
     and, once freed, leaves a husk of it in sys.modules: the next instance of an FMU with
     that module name, in the same process, then fails to instantiate. Forget the module
-    before instantiating, so that the FMU imports its own."""
+    before instantiating, so that the FMU imports its own. True for a pythonfmu FMU.
+
+    pythonfmu 0.7's runtime has a further fault that no host can work around: after some
+    ten instantiations in one process (of one FMU or several) the interpreter's memory is
+    corrupted. ``quadcosim run`` instantiates each unit once per process."""
     marker = unzipdir / "resources" / "slavemodule.txt"
-    if marker.is_file():
-        sys.modules.pop(marker.read_text().strip(), None)
+    if not marker.is_file():
+        return False
+    sys.modules.pop(marker.read_text().strip(), None)
+    return True
+
 
 
 class FmuUnit:
