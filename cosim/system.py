@@ -77,6 +77,9 @@ def check_connections(units: dict, connections: list[tuple[str, str]]) -> list[s
             ts, td = _type_of(su, sv), _type_of(du, dv)
             if ts != td:
                 problems.append(f"{where}: type mismatch, {src} is {ts} and {dst} is {td}")
+            elif ts == "String":
+                problems.append(f"{where}: String variables cannot be connected (set them "
+                                "as parameters)")
             if dst in seen:
                 problems.append(f"{where}: input {dst} is already connected (from "
                                 f"{seen[dst]!r}); an input takes one connection")
