@@ -511,6 +511,8 @@ def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = N
     if problems:
         raise ScenarioError([f"{source}: key 'controller.{key}': {msg}"
                              for key, msg in problems])
+    if base_dir is None and Path(source).is_file():  # the text of a file (a sweep's base)
+        base_dir = Path(source).parent
     scenario._base_dir = Path(base_dir) if base_dir is not None else None
     if scenario.units or scenario.connections:  # [units], [[connections]]: check them now
         from .system import SystemError_, build_system

@@ -106,6 +106,13 @@ def build_system(scenario, fmu=None) -> System:
                                            section.parameters)
         except FmuError as e:
             problems.append(f"[units.{name}]: {e}")
+    for n, ev in enumerate(scenario.script):  # script events act on built-in units
+        if (ev.modes or ev.manual) and "controller" in declared_units:
+            problems.append(f"script.{n}: modes and manual values need the built-in "
+                            "controller, and [units.controller] replaces it")
+        if ev.reference and "reference" in declared_units:
+            problems.append(f"script.{n}: a reference change needs the built-in reference, "
+                            "and [units.reference] replaces it")
     if problems:
         raise SystemError_(problems)
     every = {**builtin, **declared_units}  # a declared unit replaces the built-in one

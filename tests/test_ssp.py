@@ -229,3 +229,30 @@ def test_step_read_from_the_osp_annotation():
 
     assert _step_of(repr(1 / 14)) == Fraction(1, 14)
     assert _step_of("0.01") == Fraction(1, 100)
+
+
+def test_export_of_declared_units_runs_as_the_scenario(tmp_path, pd_fmu):
+    """A scenario with [units.controller] and [[connections]] exports its own units: the
+    SSP's run equals the scenario's."""
+    from test_units_connections import pd_scenario
+
+    path = pd_scenario(tmp_path, pd_fmu)
+    ssp = tmp_path / "pd.ssp"
+    assert main(["ssp", "export", str(path), "-o", str(ssp)]) == 0
+    with zipfile.ZipFile(ssp) as z:
+        assert {"resources/plant.fmu", "resources/controller.fmu"} <= set(z.namelist())
+    for args in (("run", path, "--out", tmp_path / "a", "--no-figures"),
+                 ("run", ssp, "--out", tmp_path / "b")):
+        rc, _, err = run_cli(*args, "--no-progress")
+        assert rc == 0, err
+    a, b = read_csv(tmp_path / "a" / "results.csv"), read_csv(tmp_path / "b" / "results.csv")
+    assert a == b
+
+
+def test_export_refuses_a_built_in_unit_in_declared_connections(tmp_path, pd_fmu, capsys):
+    from test_units_connections import pd_scenario
+
+    path = pd_scenario(tmp_path, pd_fmu, wiring=PD_WIRING + [("plant.x", "sensor.x")])
+    assert main(["ssp", "export", str(path), "-o", str(tmp_path / "x.ssp")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unit 'sensor' is built in and has no FMU" in err[0], err

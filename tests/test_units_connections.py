@@ -157,6 +157,9 @@ BAD = {
                           "parameter 'z_reff' is no variable of it; its parameters: z_ref"),
     "parameter of the wrong type": (dict(parameters='z_ref = "high"'),
                                     "parameter z_ref is Real, got 'high'"),
+    "script on a replaced controller": (
+        dict(extra='[[script]]\ntime = 1.0\nmodes = { yaw = "manual" }\n'),
+        "script.0: modes and manual values need the built-in controller"),
     "malformed connection": (dict(wiring=PD_WIRING + [("plant", "controller.vz")]),
                              "key 'connections.10.from'"),
 }
