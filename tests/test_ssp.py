@@ -5,11 +5,12 @@ scenario's run; an SSP written by hand (as another tool would) runs too.
 Tolerances, and why:
 - ``quadcosim run FILE.ssp`` against ``quadcosim run SCENARIO``: the same FMU and the same
   Python law, stepped by the same master: equal to the last bit.
-- libcosim: its step is an integer number of nanoseconds, 71,428,571 ns for 1/14 s, 6e-9
-  shorter relatively, so after N steps its time is N * 2.9e-9 s behind ours (8e-7 s at
-  most here); the vehicle moves at under 0.1 m/s by then and the reference velocity is at
-  most 0.063 m/s (the circle): 1e-6 m and 1e-6 rad are a wide margin. libcosim gives the
-  units' initial outputs to the first step, as our master does.
+- libcosim: its step is an integer number of nanoseconds, 71,428,571 ns for 1/14 s, 0.43
+  ns (6e-9 relatively) short, so after N steps its time is N * 0.43 ns behind ours
+  (1.2e-7 s for hover's 280 steps, 3e-7 s for tracking's 700); the vehicle moves at under
+  0.1 m/s by then and the reference velocity is at most 0.063 m/s (the circle), which
+  accounts for ~3e-8 m: 1e-6 m and 1e-6 rad leave a wide margin. libcosim gives the units'
+  initial outputs to the first step, as our master does.
 - fmpy's ``simulate_ssp`` starts every connector at 0.0 instead of the units' initial
   outputs: in the first step the law sees the pose (0, 0, 0, 0, 0, 0) and the plant's
   motors are commanded 0 rad/s. That 1/14 s disturbance (2 cm off within 5 s) decays with
