@@ -8,6 +8,7 @@ once, and values move through preallocated ctypes arrays, one ``fmi2SetReal``/``
 
 from __future__ import annotations
 
+import collections
 import os
 import shutil
 import sys
@@ -150,11 +151,11 @@ class FmuUnit:
         self.outputs = [_start(v) for v in outs]
         self._ins, self._outs = ins, outs
         self._slave = None
-        self.messages: list[str] = []
+        self.messages: collections.deque[str] = collections.deque(maxlen=10)
 
     # ---- FMI -----------------------------------------------------------------------
     def _fail(self, t, what, e):
-        detail = "; ".join(self.messages[-3:]) or str(e) or type(e).__name__
+        detail = "; ".join(list(self.messages)[-3:]) or str(e) or type(e).__name__
         raise UnitFailure(self.name, t, f"{what} failed: {detail}") from e
 
     def setup(self, t0: float) -> None:
@@ -194,7 +195,8 @@ class FmuUnit:
             raise UnitFailure(self.name, t0, f"cannot load {self.path}: {e}") from e
 
         def logger(env, name, status, category, message):
-            self.messages.append(message.decode("utf-8", "replace"))
+            if status >= 1:  # warnings and errors, for the failure's message
+                self.messages.append(" ".join(message.decode("utf-8", "replace").split()))
 
         cb = fmi2CallbackFunctions()
         cb.logger = fmi2CallbackLoggerTYPE(logger)
@@ -204,7 +206,8 @@ class FmuUnit:
         _forget_pythonfmu_module(target)
         s = self._slave
         try:
-            s.instantiate(callbacks=cb)
+            # logging on: some FMUs (pythonfmu's) log their errors only then
+            s.instantiate(callbacks=cb, loggingOn=True)
             s.setupExperiment(startTime=t0)
             s.enterInitializationMode()
             self._set_by_name(self.parameters)

@@ -63,3 +63,22 @@ def test_one_process_runs_the_controller_fmu_twice(tmp_path):
                  "--set", "simulation.stop_time=2"]) == 0
     first, second = in_child("run_ssp_twice", ssp)
     assert first == second
+
+
+def test_bad_gains_fail_with_the_laws_own_message(tmp_path, controller_fmu):
+    """The FMU checks the gains when it leaves initialization, as a scenario does (42);
+    the FMU's message reaches the user through the FMU unit: one line, exit 1."""
+    from fmus import connections_toml, run_cli
+
+    wiring = [(f"plant.{v}", f"controller.{v}") for v in ("x", "y", "z", "psi", "theta",
+                                                         "phi")]
+    wiring += [(f"controller.w{i}_cmd", f"plant.w{i}_cmd") for i in range(1, 5)]
+    path = tmp_path / "bad-gains.toml"
+    path.write_text(f'[units.controller]\nfmu = "{controller_fmu}"\n'
+                    'parameters = { M_theta2 = 1.5 }\n' + connections_toml(wiring))
+    rc, _, err = run_cli("run", path, "--out", tmp_path / "o", "--no-progress",
+                         "--no-figures")
+    assert rc == 1
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("quadcosim: unit 'controller' failed at t = 0 s: ")
+    assert "M_theta1 = 2 must be >= 2 M_theta2 = 3, (42)" in last
