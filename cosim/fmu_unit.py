@@ -9,6 +9,7 @@ once, and values move through preallocated ctypes arrays, one ``fmi2SetReal``/``
 from __future__ import annotations
 
 import collections
+import hashlib
 import os
 import shutil
 import sys
@@ -108,6 +109,14 @@ def _forget_pythonfmu_module(unzipdir: Path) -> bool:
     return True
 
 
+def _content_key(path: Path) -> str:
+    """A key of the FMU file's bytes (tools keep a GUID across rebuilds of changed code)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
 
 class FmuUnit:
     """A co-simulation FMU as a stepped unit.
@@ -178,7 +187,7 @@ class FmuUnit:
 
         md = self.md
         try:
-            target = cache_dir() / "unpacked-units" / f"{self.path.stem}-{md.guid.strip('{}')}"
+            target = cache_dir() / "unpacked-units" / f"{self.path.stem}-{_content_key(self.path)}"
             if not (target / "modelDescription.xml").exists():  # unpack once, atomically
                 target.parent.mkdir(parents=True, exist_ok=True)
                 tmp = tempfile.mkdtemp(dir=target.parent, prefix=".unpack-")
