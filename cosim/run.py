@@ -227,7 +227,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         files.append(out / "results.csv")
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         files.append(out / "summary.json")
-        if figures:
+        if figures and not declared:  # fig4 and fig5 plot the built-in loop's columns
             from .plots import write_figures
 
             c = scenario.controller

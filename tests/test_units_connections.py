@@ -52,9 +52,9 @@ parameters = {{ {parameters} }}
 
 def test_pd_controller_fmu_replaces_the_builtin_one_and_hovers(tmp_path, pd_fmu, fmu_path):
     path = pd_scenario(tmp_path, pd_fmu)
-    rc, out, err = run_cli("run", path, "--out", tmp_path / "out", "--no-progress",
-                           "--no-figures")
+    rc, out, err = run_cli("run", path, "--out", tmp_path / "out", "--no-progress")
     assert rc == 0, err
+    assert "Traceback" not in err
     d = read_csv(tmp_path / "out" / "results.csv")
     # it hovers at its own parameter z_ref = 0.4 (not its default 0.5), level
     assert abs(d["z"][-1] - 0.4) < 0.01
