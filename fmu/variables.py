@@ -16,12 +16,13 @@ from dataclasses import dataclass
 #: The paper's sampling period T (section 4.2): 1/14 s.
 T_PAPER = 1.0 / 14.0
 
-#: Internal RK4 steps per paper sampling period (default of parameter ``solver_step``).
-SUBSTEPS_PER_T = 100
+#: Internal RK4 steps per paper sampling period (default of parameter ``solver_step``),
+#: chosen by the accuracy study of docs/model.md (bench/bench_fmu_substeps.py).
+SUBSTEPS_PER_T = 20
 
 #: The most RK4 steps one ``fmi2DoStep`` takes: it bounds the work of a single call (about
-#: 0.3 s on a 2020s core). With the default solver_step the largest step is about 714 s; a
-#: longer step is refused with a message that gives the largest one.
+#: 0.3 s on a 2020s core). With the default solver_step the largest step is about 3571 s;
+#: a longer step is refused with a message that gives the largest one.
 MAX_SOLVER_STEPS_PER_DOSTEP = 1_000_000
 
 
@@ -70,7 +71,9 @@ REALS: tuple[Var, ...] = (
     _param("solver_step", "s", T_PAPER / SUBSTEPS_PER_T, 1e-7, 1.0,
            "Fixed RK4 step of Co-Simulation, on the grid startTime + n solver_step (a "
            "communication step that ends off the grid ends with a shorter RK4 step); one "
-           f"fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} RK4 steps"),
+           f"fmi2DoStep takes at most {MAX_SOLVER_STEPS_PER_DOSTEP} RK4 steps, so the "
+           f"largest communication step is {MAX_SOLVER_STEPS_PER_DOSTEP} solver_step "
+           f"({MAX_SOLVER_STEPS_PER_DOSTEP * T_PAPER / SUBSTEPS_PER_T:.0f} s at the default)"),
     # -- initial state ------------------------------------------------------------------
     _param("x0", "m", 0.0, -1e6, 1e6, "Initial x"),
     _param("y0", "m", 0.0, -1e6, 1e6, "Initial y"),

@@ -19,10 +19,12 @@ import textwrap
 
 import pytest
 
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
+
 T = 1 / 14
 T0 = 0.123456789  # a start time whose bytes occur nowhere else in a state
 STEPS = 3  # communication steps before the state is taken
-SUBSTEPS = 100  # RK4 steps per T with the default solver_step
+SUBSTEPS = SUBSTEPS_PER_T  # RK4 steps per T with the default solver_step
 MAX_SUBSTEPS = 1_000_000  # the largest number of RK4 steps one fmi2DoStep takes
 BOUND_S = 1.0  # the acceptance bound on the time until the error
 
@@ -123,7 +125,7 @@ def test_huge_step_is_refused_at_once_naming_the_largest_step(fmu_path, h):
 
 def test_the_largest_step_is_taken_and_one_solver_step_more_is_not(fmu_path):
     """The limit is where it is stated: MAX_SUBSTEPS solver steps in one call are taken
-    (the vehicle falls and rests on the ground for 714 s), one more is refused."""
+    (the vehicle falls and rests on the ground), one more is refused."""
     from quadcosim.fmu.plant import Plant, PlantError
 
     hs = T / SUBSTEPS
@@ -132,3 +134,14 @@ def test_the_largest_step_is_taken_and_one_solver_step_more_is_not(fmu_path):
         assert plant.in_contact() and plant.get(["z"]) == [0.0]
         with pytest.raises(PlantError, match="longer than the largest step"):
             plant.step((MAX_SUBSTEPS + 1) * hs)
+
+
+def test_the_model_description_states_the_largest_step(fmu_path):
+    """Other tools' users read the limit in modelDescription.xml (solver_step's
+    description), in the numbers that the test above finds in the binary."""
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu_path))
+    (solver_step,) = [v for v in md.modelVariables if v.name == "solver_step"]
+    assert f"at most {MAX_SUBSTEPS} RK4 steps" in solver_step.description
+    assert f"({MAX_SUBSTEPS * T / SUBSTEPS:.0f} s at the default)" in solver_step.description
