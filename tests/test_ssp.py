@@ -29,6 +29,7 @@ import pytest
 from lxml import etree
 
 from quadcosim.cli import main
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
 
 from fmus import PD_WIRING, in_child, run_cli
 
@@ -90,7 +91,7 @@ def test_export_validates_against_the_ssp_schema(exported):
         params = {(s.get("name"), p.get("name")): p[0].get("value")
                   for s in sets for p in s.findall("ssv:Parameters/ssv:Parameter", ns)}
         assert float(params[("plant", "m")]) == 0.52
-        assert float(params[("plant", "solver_step")]) == (1 / 14) / 100
+        assert float(params[("plant", "solver_step")]) == (1 / 14) / SUBSTEPS_PER_T
         assert float(params[("controller", "a_z1")]) == 2.08
 
 

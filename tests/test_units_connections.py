@@ -15,6 +15,7 @@ import pytest
 from quadcosim.cli import main
 from quadcosim.cosim.run import COLUMNS, run_scenario
 from quadcosim.cosim.scenario import ScenarioError, load
+from quadcosim.fmu.variables import SUBSTEPS_PER_T
 
 from conftest import hover_speed
 from fmus import PD_WIRING, connections_toml, in_child, run_cli
@@ -62,7 +63,7 @@ def test_pd_controller_fmu_replaces_the_builtin_one_and_hovers(tmp_path, pd_fmu,
     assert abs(d["theta"][0] - 0.05) < 1e-12 and abs(d["phi"][0] + 0.04) < 1e-12
 
     ref = in_child("jacobi_with_fmpy", fmu_path, pd_fmu,
-                   {"z0": 0.2, "theta0": 0.05, "phi0": -0.04, "solver_step": T / 100,
+                   {"z0": 0.2, "theta0": 0.05, "phi0": -0.04, "solver_step": T / SUBSTEPS_PER_T,
                     "w_init": hover_speed()},  # in the air: the motors at hover, (5)
                    {"z_ref": 0.4}, N, tmp_path / "jacobi")
     assert len(ref) == len(d["time"]) == N + 1
