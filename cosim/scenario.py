@@ -18,6 +18,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PrivateAttr,
     ValidationError,
     field_validator,
     model_validator,
@@ -353,6 +354,23 @@ def check_name(v: str) -> str:
 FolderName = Annotated[str, AfterValidator(check_name)]
 
 
+class UnitSection(_Strict):
+    """``[units.NAME]``: an FMI 2.0 co-simulation FMU as a unit (a built-in name replaces
+    the built-in unit)."""
+
+    fmu: str = Field(min_length=1)  # relative to the scenario file
+    parameters: dict[str, bool | int | Finite | str] = {}  # start values by variable name
+
+
+class ConnectionSection(_Strict):
+    """``[[connections]]``: from = "unit.output", to = "unit.input"."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    from_: str = Field(alias="from", pattern=r"^[^.\s]+\.\S+$")
+    to: str = Field(pattern=r"^[^.\s]+\.\S+$")
+
+
 class Scenario(_Strict):
     name: FolderName = ""
     description: str = ""
@@ -365,6 +383,12 @@ class Scenario(_Strict):
     disturbance: DisturbanceSection = DisturbanceSection()
     script: list[ScriptEvent] = []
     expect: Expect | None = None
+    units: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], UnitSection] = {}
+    connections: list[ConnectionSection] = []
+    #: the folder that [units] FMU paths are relative to (the scenario file's)
+    _base_dir: Path | None = PrivateAttr(default=None)
+    #: warnings found when the system was checked (unconnected inputs)
+    _warnings: list[str] = PrivateAttr(default_factory=list)
 
     # ---- the system it describes ---------------------------------------------------
     def fmu_params(self) -> dict[str, float]:
@@ -380,7 +404,15 @@ class Scenario(_Strict):
         return p
 
     def build(self, fmu=None):
-        """(units, connections) of the closed loop."""
+        """(units, connections) of the closed loop: the built-in units wired as always, or
+        the scenario's [units] and [[connections]] (see :mod:`quadcosim.cosim.system`)."""
+        from .system import build_system
+
+        system = build_system(self, fmu=fmu)
+        return system.units, system.connections
+
+    def builtin_units(self, fmu=None):
+        """(units, connections): the built-in units and their default wiring."""
         T = self.simulation.T
         c = self.controller
         plant = PlantUnit(self.fmu_params(), fmu=fmu)
@@ -639,11 +671,13 @@ def load(path: str | Path, overrides: list[str] | None = None,
          stop_time: float | None = None) -> Scenario:
     """Read and validate a scenario file; ScenarioError lists every problem, one a line."""
     path = Path(path)
-    return loads(read_text(path), str(path), overrides, stop_time=stop_time, name=path.stem)
+    return loads(read_text(path), str(path), overrides, stop_time=stop_time, name=path.stem,
+                 base_dir=path.parent)
 
 
 def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = None, *,
-          stop_time: float | None = None, name: str | None = None) -> Scenario:
+          stop_time: float | None = None, name: str | None = None,
+          base_dir: str | Path | None = None) -> Scenario:
     """Validate a scenario given as TOML text (``source`` names it in the errors; ``name``
     is used when the text has none)."""
     data = parse_toml(text, source)
@@ -673,6 +707,16 @@ def loads(text: str, source: str = "<scenario>", overrides: list[str] | None = N
         raise ScenarioError([f"{source}: key 'plant.substeps': {n:,} "
                              f"steps of {scenario.plant.substeps:,} substeps are {work:.3g} "
                              f"RK4 steps, more than {MAX_SOLVER_STEPS:.0e} in one run"])
+    if base_dir is None and Path(source).is_file():  # the text of a file (a sweep's base)
+        base_dir = Path(source).parent
+    scenario._base_dir = Path(base_dir) if base_dir is not None else None
+    if scenario.units or scenario.connections:  # [units], [[connections]]: check them now
+        from .system import SystemError_, build_system
+
+        try:
+            build_system(scenario)
+        except SystemError_ as e:
+            raise ScenarioError([f"{source}: {line}" for line in e.lines]) from None
     return scenario
 
 
