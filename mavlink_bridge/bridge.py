@@ -3,20 +3,29 @@ common dialect, PX4's conventions).
 
 Three threads share the work:
 
-- a receiver reads every link, drops what is not for this vehicle (counting it) and
-  queues the rest;
+- a receiver reads every link, cuts each datagram into frames, tells from each frame's
+  header what it is (wire.py) and drops what the vehicle does not use before decoding
+  it; it verifies signatures itself (signing.py), answers reads at once (within a budget
+  of answers a second), and queues the rest per source (inbox.py);
 - a sender keeps the heartbeat at 1 Hz of wall-clock time whatever the pacing, and the
   telemetry streams at their rates (changeable with MAV_CMD_SET_MESSAGE_INTERVAL), from a
   snapshot of the last communication point;
 - the master's thread handles the queued messages at each communication point
   (:meth:`MavlinkBridge.on_step`), so that commands, setpoints and parameter changes
   take effect exactly at communication points, in order.
+
+Every numeric field a handler uses is checked against its range first (wire.refusal);
+a refused request gets the protocol's refusal (COMMAND_ACK DENIED, MISSION_ACK with the
+field's error, PARAM_ERROR) and changes nothing. A handler that fails all the same is
+contained: the failure is counted and logged once per kind, the requester answered
+FAILED where the protocol allows, and the vehicle flies on.
 """
 
 from __future__ import annotations
 
+import errno
+import logging
 import math
-import queue
 import socket
 import struct
 import threading
@@ -32,17 +41,36 @@ from quadcosim.cosim.controller import gains_from_mapping
 from quadcosim.cosim.master import Master, Observer, RunResult
 from quadcosim.cosim.reference import Hold, Waypoints
 
-from . import frames
+from . import frames, wire
+from .bounded import LruDict, TokenBucket
+from .inbox import Inbox
 from .params import GAIN_KEYS, ParamStore, decode, encode, specs
+from .signing import Verifier
 
 SYSTEM_ID, COMPONENT_ID = 1, 1
+log = logging.getLogger(__name__)
 
-#: Messages queued for the master thread at most (beyond: dropped and counted), and what
-#: it handles at one communication point at most.
-INBOX_SIZE = 2000
-#: Messages that only read the vehicle: the receiver answers them itself.
-READ_ONLY = frozenset({"HEARTBEAT", "PARAM_REQUEST_READ", "PARAM_REQUEST_LIST",
-                       "MISSION_REQUEST_LIST", "REQUEST_DATA_STREAM"})
+#: The inbox (inbox.py): sources with queued messages at most, control messages queued
+#: per source at most (beyond: dropped and counted as "dropped").
+INBOX_SOURCES = 16
+LANE_SIZE = 256
+#: Answers to reads (one per PARAM_REQUEST_READ or MISSION_REQUEST_LIST, one per
+#: parameter for PARAM_REQUEST_LIST) a second, and in a burst, at most, in all and per
+#: source (READ_SOURCES sources remembered); the excess requests are dropped unparsed and
+#: counted ("read_limited").
+READ_ANSWERS_PER_S = 20_000
+READ_ANSWERS_BURST = 2_000
+READ_ANSWERS_PER_S_PER_SOURCE = 5_000
+READ_SOURCES = 256
+#: udpin peers answered at most; a new one beyond waits until one is silent for
+#: PEER_TIMEOUT (counted "peers_refused").
+MAX_PEERS = 16
+PEER_TIMEOUT = 10.0
+#: Signing streams (link id, system, component) remembered per link at most.
+MAX_SIGNING_STREAMS = 256
+#: Kinds of contained failures logged (each once) at most.
+MAX_FAILURE_KINDS = 64
+SOCKET_BUFFER = 1 << 22  # SO_RCVBUF asked for (the kernel caps it at net.core.rmem_max)
 STEP_BUDGET_MESSAGES = 400
 STEP_BUDGET_S = 0.004
 #: The receiver and the sender keep quiet from QUIET_BEFORE before a paced communication
@@ -109,7 +137,9 @@ class TlogWriter:
 
 
 class Link:
-    """One MAVLink connection (a pymavlink connection string)."""
+    """One MAVLink connection (a pymavlink connection string). pymavlink opens it and
+    sends on it; what arrives is read here, as raw bytes (``pump``), so that pymavlink's
+    parser keeps no state per message name, id or source (``mavfile.post_message``)."""
 
     def __init__(self, url: str, tlog: TlogWriter | None, signing_key: bytes | None,
                  counters: Counter):
@@ -121,48 +151,97 @@ class Link:
         # MAVLink 2, common dialect, whatever pymavlink's global choice (MAVLINK20)
         self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=SYSTEM_ID,
                                         srcComponent=COMPONENT_ID)
-        self.conn.mav.robust_parsing = True
+        self.decoder = mavlink.MAVLink(None)  # decodes only; never signs nor verifies
         port = getattr(self.conn, "port", None)
         if port is not None and hasattr(port, "setsockopt"):
             try:  # room for bursts: the kernel drops what does not fit, unseen
-                port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+                port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_BUFFER)
             except OSError:
                 pass
         self.lock = threading.Lock()
         self.tlog = tlog
         self.counters = counters
+        self.verifier = None
         if signing_key is not None:
-            self.conn.setup_signing(signing_key, sign_outgoing=True,
-                                    allow_unsigned_callback=self._allow_unsigned)
+            self.verifier = Verifier(signing_key, MAX_SIGNING_STREAMS)
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        self._stream = bytearray()  # a byte stream's unparsed tail
 
     @property
     def datagrams(self) -> bool:
         return isinstance(self.conn, mavutil.mavudp)
 
-    def receive(self) -> list | None:
-        """The messages waiting on the link, None when nothing is. On UDP one datagram at a
-        time, parsed on its own: a datagram is a whole frame or lost, and what a truncated
-        one leaves unparsed must not swallow the next (from the same peer or another)."""
+    def pump(self, on_frame, limit: int, quiet) -> int:
+        """Read what waits on the link, at most ``limit`` datagrams or reads, and call
+        on_frame(link, frame, address) for every frame; returns the reads done. On UDP
+        each datagram is cut on its own: a datagram is whole frames or lost, and what a
+        truncated one leaves must not swallow the next (from the same peer or another)."""
+        counters = self.counters
         if not self.datagrams:
-            msg = self.conn.recv_match(blocking=False)
-            return None if msg is None else [msg]
-        data = self.conn.recv()  # also keeps pymavlink's list of udpin peers
-        if not data:
-            return None
-        mav = self.conn.mav
-        try:
-            msgs = mav.parse_buffer(data) or []
-        finally:
-            mav.buf, mav.buf_index = bytearray(), 0
-            mav.expected_length = mavlink.HEADER_LEN_V1 + 2  # as a new parser starts
-            mav.have_prefix_error = False
-        for msg in msgs:
-            self.conn.post_message(msg)
-        return msgs
+            data = self.conn.recv(4096)
+            if not data:
+                return 0
+            buf = self._stream
+            buf += data
+            frames_, junk, used = wire.split(buf)
+            del buf[:used]
+            if len(buf) > wire.MAX_STREAM_BUFFER:
+                junk += 1
+                buf.clear()
+            counters["bad_data"] += junk
+            for f in frames_:
+                on_frame(self, f, None)
+            return 1
+        sock = self.conn.port
+        for i in range(limit):
+            if i % RECEIVE_BATCH == 0:
+                quiet()
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return i
+            except OSError as e:  # ICMP errors of earlier sends: nothing to read
+                if e.errno in (errno.ECONNREFUSED, errno.EHOSTUNREACH, errno.ENETUNREACH):
+                    continue
+                raise
+            n = len(data)
+            if n >= 12 and data[0] == wire.V2 and \
+                    n == 12 + data[1] + (13 if data[2] & wire.SIGNED else 0):
+                on_frame(self, data, addr)  # one MAVLink 2 frame: the common case
+                continue
+            frames_, junk, used = wire.split(data)
+            counters["bad_data"] += junk + (used < n)
+            for f in frames_:
+                on_frame(self, f, addr)
+        return limit
 
-    def _allow_unsigned(self, mav, msg_id):
-        self.counters["unsigned_rejected"] += 1
-        return False
+    def note_peer(self, addr) -> None:
+        """A udpin link answers the peers it heard from (pymavlink's ``clients``): at most
+        MAX_PEERS, a new one taking the place of one silent for PEER_TIMEOUT."""
+        conn = self.conn
+        if addr is None or not getattr(conn, "udp_server", False):
+            return
+        alive = conn.clients_last_alive
+        now = time.time()
+        if addr in alive:
+            alive[addr] = now
+            return
+        with self.lock:  # the sender iterates over conn.clients under this lock
+            if len(conn.clients) >= MAX_PEERS:
+                oldest = min(alive, key=alive.get)
+                if now - alive[oldest] < PEER_TIMEOUT:
+                    self.counters["peers_refused"] += 1
+                    return
+                conn.clients.discard(oldest)
+                del alive[oldest]
+            conn.clients.add(addr)
+            alive[addr] = now
+
+    def signed_from(self, stamp: int) -> None:
+        """After a verified frame: our next timestamp is at least the sender's."""
+        with self.lock:
+            s = self.conn.mav.signing
+            s.timestamp = max(s.timestamp, stamp)
 
     def send(self, msg) -> None:
         with self.lock:
@@ -223,7 +302,11 @@ class MavlinkBridge(Observer):
         self.counters: Counter = Counter()
         self.links: list[Link] = []
         # bounded: under a flood the excess is dropped (and counted), not buffered
-        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_SIZE)
+        self.inbox = Inbox(INBOX_SOURCES, LANE_SIZE)
+        self._reads = TokenBucket(READ_ANSWERS_PER_S, READ_ANSWERS_BURST)
+        self._source_reads = LruDict(READ_SOURCES)  # source -> TokenBucket
+        self._failures = LruDict(MAX_FAILURE_KINDS)  # contained failures, logged once each
+        self._decoder = mavlink.MAVLink(None)  # the master thread's (stream slots)
         self.snapshot = Snapshot()
         self.intervals = dict(STREAMS)
         self._stop = threading.Event()
@@ -276,15 +359,25 @@ class MavlinkBridge(Observer):
         self._update_snapshot(t)
         end = time.perf_counter() + STEP_BUDGET_S
         for _ in range(STEP_BUDGET_MESSAGES):
-            try:
-                link, msg = self.inbox.get_nowait()
-            except queue.Empty:
+            item = self.inbox.get()
+            if item is None:
                 break
+            link, msg, raw = item
+            if raw:  # a stream slot's frame, decoded now
+                msg = self._decode(link, msg, self._decoder)
+                if msg is None or not self._for_us(msg):
+                    continue
+                self.counters["received"] += 1
+                if link.tlog is not None:
+                    link.tlog.write(msg.get_msgbuf())
             self._handle(link, msg)
             if time.perf_counter() > end:
                 self.counters["budget_exhausted"] += 1
                 break
-        self._vehicle_logic(t)
+        try:
+            self._vehicle_logic(t)
+        except Exception as e:  # contained as a handler's failure is
+            self._contained("vehicle_logic", e)
 
     def on_stop(self, master: Master, result: RunResult) -> None:
         self._stop.set()
@@ -309,53 +402,99 @@ class MavlinkBridge(Observer):
         while not self._stop.is_set():
             idle = True
             for link in self.links:
-                for i in range(2000):  # bounded per pass, so one flooding link cannot starve
-                    if i % RECEIVE_BATCH == 0:
-                        self._quiet()
-                    try:
-                        msgs = link.receive()
-                    except Exception:
-                        self.counters["parse_errors"] += 1
-                        continue
-                    if msgs is None:
-                        break
-                    idle = False
-                    for msg in msgs:
-                        self._accept(link, msg)
+                try:  # bounded per pass, so that one flooding link cannot starve the others
+                    if link.pump(self._frame, 2000, self._quiet):
+                        idle = False
+                except Exception as e:
+                    self._contained("receive", e)
             if idle:
                 self._stop.wait(0.002)
 
-    def _accept(self, link: Link, msg) -> None:
-        mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            self.counters["bad_data"] += 1
+    def _frame(self, link: Link, frame: bytes, addr) -> None:
+        """One frame as it came: classified by its header (wire.KINDS), signature
+        verified, then counted, answered, queued or dropped; decoded only if the vehicle
+        uses it and there is room for it."""
+        c = self.counters
+        msg_id, system, component = wire.header(frame)
+        if system == SYSTEM_ID and component == COMPONENT_ID:
+            c["own_echo"] += 1
             return
-        if mtype.startswith("UNKNOWN"):
-            self.counters["unknown_id"] += 1
+        if link.verifier is not None:
+            why = link.verifier.check(frame)
+            if why is not None:
+                c["unsigned_rejected" if why == "unsigned" else why] += 1
+                return
+            link.signed_from(link.verifier.newest)
+        kind = wire.KINDS.get(msg_id)
+        if kind is None:
+            c["unused" if msg_id in mavlink.mavlink_map else "unknown_id"] += 1
             return
-        if msg.get_srcSystem() == SYSTEM_ID and msg.get_srcComponent() == COMPONENT_ID:
-            self.counters["own_echo"] += 1
+        link.note_peer(addr)
+        source = (id(link), addr)  # see inbox.py: an address, not forgeable ids
+        if kind == "count":  # HEARTBEAT, REQUEST_DATA_STREAM: counted only
+            c["received"] += 1
+            c["gcs_heartbeats" if msg_id == 0 else "request_data_stream"] += 1
+            if link.tlog is not None:
+                link.tlog.write(frame)
             return
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, SYSTEM_ID):
-            self.counters["other_system"] += 1
+        if kind == "latest":
+            self.inbox.put_latest(source, msg_id, (link, frame, True))
             return
-        tcomp = getattr(msg, "target_component", 0)
-        if tcomp not in (0, COMPONENT_ID) and mtype not in ("MANUAL_CONTROL",):
-            self.counters["other_component"] += 1
+        if kind == "read":
+            cost = len(self.params.order) if msg_id == wire.PARAM_REQUEST_LIST_ID else 1
+            bucket = self._source_reads.get(source)
+            if bucket is None:
+                bucket = self._source_reads[source] = TokenBucket(
+                    READ_ANSWERS_PER_S_PER_SOURCE, READ_ANSWERS_BURST)
+            if not (bucket.take(cost) and self._reads.take(cost)):
+                c["read_limited"] += 1
+                return
+        elif not self.inbox.room(source):
+            c["dropped"] += 1
             return
+        msg = self._decode(link, frame, link.decoder)
+        if msg is None or not self._for_us(msg):
+            return
+        c["received"] += 1
         if link.tlog is not None:
-            link.tlog.write(msg.get_msgbuf())
-        self.counters["received"] += 1
-        if mtype in READ_ONLY:
+            link.tlog.write(frame)
+        if kind == "read":
             # reads change nothing: answered here at once, so that a flood of them never
             # queues up ahead of commands, nor costs the master thread its deadlines
-            getattr(self, f"_on_{mtype.lower()}")(link, msg)
-            return
+            self._handle(link, msg)
+        elif not self.inbox.put(source, (link, msg, False)):
+            c["dropped"] += 1
+
+    def _decode(self, link: Link, frame: bytes, decoder):
         try:
-            self.inbox.put_nowait((link, msg))
-        except queue.Full:
-            self.counters["dropped"] += 1
+            return decoder.decode(bytearray(frame))
+        except Exception:  # a bad CRC, a bad length: pymavlink's MAVError and the like
+            self.counters["bad_data"] += 1
+            return None
+
+    def _for_us(self, msg) -> bool:
+        c = self.counters
+        target = getattr(msg, "target_system", 0)
+        if msg.get_type() == "MANUAL_CONTROL":
+            target = msg.target
+        if target not in (0, SYSTEM_ID):
+            c["other_system"] += 1
+            return False
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT_ID):
+            c["other_component"] += 1
+            return False
+        return True
+
+    def _contained(self, kind: str, e: BaseException) -> None:
+        """Count a failure and log it the first time its kind (where, exception type)
+        occurs; the vehicle goes on."""
+        key = f"{kind}:{type(e).__name__}"
+        self.counters["failures"] += 1
+        if key in self._failures:
+            self._failures[key] += 1
+            return
+        self._failures[key] = 1
+        log.error("contained failure in %s (logged once): %r", kind, e, exc_info=e)
 
     def _sender(self) -> None:
         next_hb = time.monotonic()
@@ -637,22 +776,57 @@ class MavlinkBridge(Observer):
 
     # ---- handlers (master thread) --------------------------------------------------
     def _handle(self, link: Link, msg) -> None:
-        handler = getattr(self, f"_on_{msg.get_type().lower()}", None)
-        if handler is not None:
-            try:
-                handler(link, msg)
-            except (ValueError, TypeError, KeyError) as e:
-                self.counters["handler_errors"] += 1
-                self.statustext(f"rejected {msg.get_type()}: {e}"[:50],
-                                mavlink.MAV_SEVERITY_WARNING)
+        """Check the fields a handler uses (wire.refusal), then run it; any failure is
+        contained (counted, logged once per kind, answered FAILED where the protocol
+        has an answer)."""
+        name = f"_on_{msg.get_type().lower()}"
+        handler = getattr(self, name, None)
+        if handler is None:
+            return
+        try:
+            refused = wire.refusal(msg)
+            if refused is not None:
+                self._refuse(link, msg, refused)
+                return
+            handler(link, msg)
+        except Exception as e:
+            self._contained(name, e)
+            self._answer_failure(link, msg)
 
-    def _on_heartbeat(self, link, msg):
-        self.counters["gcs_heartbeats"] += 1
+    def _refuse(self, link: Link, msg, r: wire.Refusal) -> None:
+        """A request with a field out of range: refused as the protocol says, if it says."""
+        mtype = msg.get_type()
+        self.counters["refused"] += 1
+        self.counters[f"refused:{mtype}"] += 1  # handled types only: bounded
+        if mtype == "MANUAL_CONTROL":
+            self.counters["manual_out_of_range"] += 1
+            return
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            self._ack(link, msg.command, r.code, r.text(f"Command {msg.command}", "denied"),
+                      msg)
+            return
+        text = r.text("setpoint" if mtype.startswith("SET_POSITION_TARGET") else mtype)
+        self.statustext(text, mavlink.MAV_SEVERITY_WARNING)
+        if r.code is not None and mtype.startswith("MISSION_"):
+            link.send(mavlink.MAVLink_mission_ack_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), r.code,
+                getattr(msg, "mission_type", 0)))
 
-    def _on_request_data_stream(self, link, msg):
-        """MAVProxy's legacy stream request: the streams run at their own rates (PX4 also
-        ignores it); counted only."""
-        self.counters["request_data_stream"] += 1
+    def _answer_failure(self, link: Link, msg) -> None:
+        mtype = msg.get_type()
+        try:
+            if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+                self._ack(link, msg.command, mavlink.MAV_RESULT_FAILED, None, msg)
+            elif mtype.startswith("MISSION_"):
+                self.mission_upload = None
+                link.send(mavlink.MAVLink_mission_ack_message(
+                    msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ERROR, 0))
+        except Exception as e:
+            self._contained("answer_failure", e)
+
+    def _param_error(self, link: Link, msg, name: str, index: int, error: int) -> None:
+        link.send(mavlink.MAVLink_param_error_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), name.encode()[:16], index, error))
 
     # parameters
     def _param_value(self, name: str):
@@ -666,17 +840,22 @@ class MavlinkBridge(Observer):
             link.send(self._param_value(name))
 
     def _on_param_request_read(self, link, msg):
-        name = msg.param_id if msg.param_index < 0 else None
+        name = wire.param_id(msg) if msg.param_index < 0 else None
         if name is None and 0 <= msg.param_index < len(self.params.order):
             name = self.params.order[msg.param_index]
         if name in self.params.specs:
             link.send(self._param_value(name))
+        else:
+            self._param_error(link, msg, wire.param_id(msg) or "", msg.param_index,
+                              mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
 
     def _on_param_set(self, link, msg):
-        name = msg.param_id
+        name = wire.param_id(msg)
         spec = self.params.specs.get(name)
         if spec is None:
-            self.statustext(f"unknown parameter {name}", mavlink.MAV_SEVERITY_WARNING)
+            self.statustext(f"unknown parameter {name or repr(msg.param_id)}"[:100],
+                            mavlink.MAV_SEVERITY_WARNING)
+            self._param_error(link, msg, name or "", -1, mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST)
             return
         value = decode(spec, msg.param_value, msg.param_type)
         reason = self.params.set(name, value)
@@ -865,8 +1044,10 @@ class MavlinkBridge(Observer):
         main = (msg.custom_mode >> 16) & 0xFF
         sub = (msg.custom_mode >> 24) & 0xFF
         mode = MODE_BY_PX4.get((main, sub if main == 4 else 0))
-        if mode is not None:
-            self._switch_mode(mode)
+        if mode is None:
+            self.statustext(f"Unknown mode {main}/{sub}", mavlink.MAV_SEVERITY_WARNING)
+            return
+        self._switch_mode(mode)
 
     # setpoints
     def _offboard_target(self, msg) -> bool:
@@ -955,10 +1136,12 @@ class MavlinkBridge(Observer):
         if up is None or msg.seq != len(up["items"]):
             return
         item = self._mission_item(msg)
-        if isinstance(item, str):
-            link.send(mavlink.MAVLink_mission_ack_message(
-                *up["src"], mavlink.MAV_MISSION_INVALID, 0))
-            self.statustext(f"Mission rejected: {item}", mavlink.MAV_SEVERITY_WARNING)
+        if isinstance(item, wire.Refusal | str):
+            code = item.code if isinstance(item, wire.Refusal) else mavlink.MAV_MISSION_INVALID
+            link.send(mavlink.MAVLink_mission_ack_message(*up["src"], code, 0))
+            text = item.text("Mission item") if isinstance(item, wire.Refusal) else \
+                f"Mission rejected: {item}"
+            self.statustext(text, mavlink.MAV_SEVERITY_WARNING)
             self.mission_upload = None
             return
         up["items"].append(item)
@@ -972,15 +1155,23 @@ class MavlinkBridge(Observer):
         """The older float form (degrees): stored as MISSION_ITEM_INT would be."""
         from types import SimpleNamespace
 
+        up = self.mission_upload
+        if up is None or msg.seq != len(up["items"]):
+            return
+        refused = wire.item_refusal(msg, float_form=True)
+        if refused is not None:  # x, y are degrees here: checked before conversion
+            link.send(mavlink.MAVLink_mission_ack_message(*up["src"], refused.code, 0))
+            self.statustext(refused.text("Mission item"), mavlink.MAV_SEVERITY_WARNING)
+            self.mission_upload = None
+            return
         fields = {k: getattr(msg, k) for k in ("seq", "frame", "command", "current",
                                                 "autocontinue", "param1", "param2", "param3",
                                                 "param4", "z", "mission_type")}
-        is_global = msg.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT)
-        if is_global and not (math.isfinite(msg.x) and math.isfinite(msg.y)):
-            fields.update(x=10**10, y=10**10)  # refused below as out of range
-        else:
-            fields.update(x=int(round(msg.x * 1e7)) if is_global else int(msg.x),
-                          y=int(round(msg.y * 1e7)) if is_global else int(msg.y))
+        if msg.command in wire.NAV_ITEMS:  # a global frame (item_refusal): degrees
+            fields.update(x=frames.degE7(msg.x), y=frames.degE7(msg.y))
+        else:  # not used: kept if it fits MISSION_ITEM_INT's int32, else 0
+            fields.update({k: int(v) if math.isfinite(v) and abs(v) < 2**31 else 0
+                           for k, v in (("x", msg.x), ("y", msg.y))})
         self._on_mission_item_int(link, SimpleNamespace(**fields))
 
     def _finish_upload(self):
@@ -992,7 +1183,11 @@ class MavlinkBridge(Observer):
             *up["src"], mavlink.MAV_MISSION_ACCEPTED, 0))
 
     def _mission_item(self, msg):
-        """A stored item: the raw fields (for download) and the point it flies to."""
+        """A stored item: the raw fields (for download) and the point it flies to; or why
+        it is refused (a wire.Refusal, or a text: out of the flight envelope)."""
+        refused = wire.item_refusal(msg, float_form=False)
+        if refused is not None:
+            return refused
         raw = {k: getattr(msg, k) for k in ("frame", "command", "current", "autocontinue",
                                             "param1", "param2", "param3", "param4", "x", "y",
                                             "z", "mission_type")}
@@ -1044,6 +1239,12 @@ class MavlinkBridge(Observer):
     _on_mission_request = _on_mission_request_int
 
     def _on_mission_clear_all(self, link, msg):
+        if msg.mission_type not in (mavlink.MAV_MISSION_TYPE_MISSION,
+                                    mavlink.MAV_MISSION_TYPE_ALL):  # no fence, no rally
+            link.send(mavlink.MAVLink_mission_ack_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ACCEPTED,
+                msg.mission_type))
+            return
         self.mission = []
         self.mission_current = 0
         if self.mode == "mission":

@@ -60,7 +60,7 @@ def test_mission_upload_download_fly(tmp_path):
         # an invalid item is refused with a reason
         bad = [(mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_CMD_NAV_WAYPOINT, 0, 0, 1.0)]
         g.pending.clear()
-        assert _upload(g, bad).type == mavlink.MAV_MISSION_INVALID
+        assert _upload(g, bad).type == mavlink.MAV_MISSION_UNSUPPORTED_FRAME
         assert len(b.mission) == 3  # the stored mission is kept
         # fly it: take off, start, every item reached, end at the last waypoint
         _take_off(g, b)
@@ -151,13 +151,13 @@ def test_signing_ignores_unsigned_commands_and_signs_telemetry(tmp_path):
         wrong = GCS(port, signing_key=hashlib.sha256(b"wrong").digest(), wait_heartbeat=False)
         wrong.conn.recv_match(blocking=True, timeout=2)  # learn the vehicle's address
         before = v.bridge.counters["received"]
-        junk = v.bridge.counters["bad_data"] + v.bridge.counters["unsigned_rejected"]
+        junk = v.bridge.counters["bad_signature"]
         for _ in range(3):
             wrong.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148,
                                         0, 0, 0, 0, 0, 0)
             time.sleep(0.2)
         assert v.bridge.counters["received"] == before
-        assert v.bridge.counters["bad_data"] + v.bridge.counters["unsigned_rejected"] > junk
+        assert v.bridge.counters["bad_signature"] >= junk + 3
         wrong.close()
     finally:
         v.stop()

@@ -260,6 +260,7 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
         before = len(b.statustexts)
         for sp in [(math.nan, 0, -1), (0, math.inf, -1), (0, 0, math.nan), (0, 0, -math.inf)]:
             gcs.mav.send(setpoint_local(*sp))
+            time.sleep(2 * T)  # a stream: only the latest setpoint of a point is looked at
         values = dict(b.params.values)
         gcs.mav.send(param_set("MIS_TAKEOFF_ALT", math.nan))
         gcs.mav.send(param_set("QC_A_Z1", math.inf))
@@ -271,7 +272,8 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
         assert b.params.values == values
         assert b.reference.reference is ref, "a non-finite setpoint must not be flown"
         texts = b.statustexts[before:]
-        assert sum("setpoint rejected: not finite" in s for s in texts) == 4, texts
+        assert sum(s.startswith("setpoint rejected") and "not finite" in s
+                   for s in texts) == 4, texts
         assert sum(s.startswith("param rejected") for s in texts) == 4, texts
         assert gcs.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 3).result == \
             mavlink.MAV_RESULT_ACCEPTED  # back to hold
