@@ -1,9 +1,11 @@
 """A served vehicle for the MAVLink tests: `quadcosim serve` in a thread, on 127.0.0.1,
-with a bounded lifetime; and a pymavlink ground station."""
+with a bounded lifetime; a pymavlink ground station; and an in-process vehicle stepped
+one communication point at a time, at full speed, for tests of the bridge's handling."""
 
 from __future__ import annotations
 
 import os
+import queue
 import socket
 import threading
 import time
@@ -14,7 +16,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from quadcosim.cosim.master import Master, Observer  # noqa: E402
 from quadcosim.cosim.scenario import load  # noqa: E402
+from quadcosim.mavlink_bridge.bridge import MavlinkBridge  # noqa: E402
 from quadcosim.mavlink_bridge.serve import serve_scenario  # noqa: E402
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -139,3 +143,129 @@ class GCS:
 
     def close(self):
         self.conn.close()
+
+
+# ---- in-process ------------------------------------------------------------------------
+
+class RecordingLink:
+    """Stands in for a bridge Link: what the vehicle sends is kept (as message objects),
+    frames are fed through the bridge's receiving path (``MavlinkBridge._frame``)."""
+
+    url = "recording"
+    tlog = None
+    verifier = None
+
+    def __init__(self):
+        self.decoder = mavutil.mavlink.MAVLink(None)
+        self.lock = threading.Lock()
+        self.sent: list = []
+
+    def pump(self, on_frame, limit, quiet):
+        return 0  # frames are fed by SteppedVehicle.step, in the master's thread
+
+    def note_peer(self, addr):
+        pass
+
+    def signed_from(self, stamp):
+        pass
+
+    def send(self, msg):
+        self.sent.append(msg)
+
+    def close(self):
+        pass
+
+
+class _Gate(Observer):
+    def __init__(self):
+        self.jobs: queue.Queue = queue.Queue()
+        self.done: queue.Queue = queue.Queue()
+        self.frames = ()
+
+    def on_step(self, master, k, t):
+        job = self.jobs.get(timeout=120)
+        if job is None:
+            master.request_stop("test finished")
+            self.frames = ()
+            return
+        self.frames = job
+
+
+class _Feed(Observer):
+    """Feeds the frames of the point just before the bridge handles its inbox."""
+
+    def __init__(self, gate, bridge, link):
+        self.gate, self.bridge, self.link = gate, bridge, link
+
+    def on_step(self, master, k, t):
+        for f in self.gate.frames:
+            self.bridge._frame(self.link, bytes(f), ("127.0.0.1", 14550))
+
+
+class _Done(Observer):
+    def __init__(self, gate):
+        self.gate = gate
+
+    def on_step(self, master, k, t):
+        self.gate.done.put(k)
+
+
+class SteppedVehicle:
+    """The served vehicle (hover.toml, on the ground, disarmed, as ``serve`` starts it)
+    with no sockets: ``step(*frames)`` runs one communication point, the frames arriving
+    just before it, and returns what the vehicle sent meanwhile. The master runs unpaced
+    in a thread; each point waits for the next ``step``."""
+
+    def __init__(self, scenario="hover"):
+        s = load(SCENARIOS / f"{scenario}.toml")
+        s = s.model_copy(update={"initial": s.initial.model_copy(
+            update={"z": 0.0, "theta": 0.0, "phi": 0.0}), "script": []})
+        units, conns = s.build()
+        next(u for u in units if u.name == "controller").armed = False
+        self.bridge = MavlinkBridge([])
+        self.link = RecordingLink()
+        self.gate = _Gate()
+        self.master = Master(units, conns, step=s.simulation.T,
+                             observers=[self.gate, _Feed(self.gate, self.bridge, self.link),
+                                        self.bridge, _Done(self.gate)])
+        self.result = None
+        self.error = None
+
+        def run():
+            try:
+                self.result = self.master.run(None)
+            except BaseException as e:  # an escaped exception: the vehicle is gone
+                self.error = e
+            finally:
+                self.gate.done.put(None)
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+        self.step()  # point 0: on_start has run
+        self.bridge.links.append(self.link)  # broadcasts (STATUSTEXT, ...) are seen too
+
+    @property
+    def alive(self) -> bool:
+        return self.thread.is_alive() and self.error is None
+
+    def step(self, *frames, timeout=30.0) -> list:
+        """One communication point; the messages the vehicle sent during it."""
+        if not self.alive:
+            raise RuntimeError(f"the vehicle is gone: {self.error!r}")
+        self.link.sent = []
+        self.gate.jobs.put(frames)
+        k = self.gate.done.get(timeout=timeout)
+        if k is None:
+            raise RuntimeError(f"the vehicle stopped: {self.error!r}")
+        return list(self.link.sent)
+
+    def run_for(self, seconds: float) -> list:
+        out = []
+        for _ in range(int(round(seconds / self.master.T))):
+            out += self.step()
+        return out
+
+    def close(self):
+        if self.thread.is_alive():
+            self.gate.jobs.put(None)
+            self.thread.join(30)
