@@ -58,9 +58,9 @@ LANE_SIZE = 256
 #: parameter for PARAM_REQUEST_LIST) a second, and in a burst, at most, in all and per
 #: source (READ_SOURCES sources remembered); the excess requests are dropped unparsed and
 #: counted ("read_limited").
-READ_ANSWERS_PER_S = 20_000
-READ_ANSWERS_BURST = 2_000
-READ_ANSWERS_PER_S_PER_SOURCE = 5_000
+READ_ANSWERS_PER_S = 5_000
+READ_ANSWERS_BURST = 500
+READ_ANSWERS_PER_S_PER_SOURCE = 1_000
 READ_SOURCES = 256
 #: udpin peers answered at most; a new one beyond waits until one is silent for
 #: PEER_TIMEOUT (counted "peers_refused").
@@ -68,8 +68,17 @@ MAX_PEERS = 16
 PEER_TIMEOUT = 10.0
 #: Signing streams (link id, system, component) remembered per link at most.
 MAX_SIGNING_STREAMS = 256
+#: Warning STATUSTEXTs (refusals) sent a second, and in a burst, at most.
+WARNINGS_PER_S = 20
+WARNINGS_BURST = 100
 #: Kinds of contained failures logged (each once) at most.
 MAX_FAILURE_KINDS = 64
+#: The .tlog: flushed this often at most; incoming messages logged at most this many a
+#: second, and in a burst (beyond: counted "tlog_skipped"; what the vehicle sends is all
+#: logged).
+TLOG_FLUSH_S = 0.05
+TLOG_IN_PER_S = 2_000
+TLOG_IN_BURST = 2_000
 SOCKET_BUFFER = 1 << 22  # SO_RCVBUF asked for (the kernel caps it at net.core.rmem_max)
 STEP_BUDGET_MESSAGES = 400
 STEP_BUDGET_S = 0.004
@@ -116,18 +125,24 @@ DEFAULT_HOME = (49.4017, 2.7956, 0.0)  # Compiegne; altitude 0 m, so AMSL = heig
 
 class TlogWriter:
     """A .tlog: each message as an 8-byte big-endian microsecond timestamp and its bytes,
-    in both directions (what MAVProxy and QGroundControl replay)."""
+    in both directions (what MAVProxy and QGroundControl replay). Flushed every
+    TLOG_FLUSH_S at most, and when closed: a session that dies keeps its log but for its
+    last TLOG_FLUSH_S."""
 
     def __init__(self, path: Path):
         path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(path, "wb")  # noqa: SIM115
         self._lock = threading.Lock()
+        self._flushed = time.monotonic()
 
     def write(self, buf: bytes) -> None:
         with self._lock:
             if self._f is not None:
                 self._f.write(struct.pack(">Q", int(time.time() * 1e6)) + buf)
-                self._f.flush()  # a session that dies keeps its log
+                now = time.monotonic()
+                if now - self._flushed >= TLOG_FLUSH_S:
+                    self._f.flush()
+                    self._flushed = now
 
     def close(self) -> None:
         with self._lock:
@@ -166,6 +181,7 @@ class Link:
             self.verifier = Verifier(signing_key, MAX_SIGNING_STREAMS)
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self._stream = bytearray()  # a byte stream's unparsed tail
+        self.udp_server = bool(getattr(self.conn, "udp_server", False))  # udpin: answers peers
 
     @property
     def datagrams(self) -> bool:
@@ -219,7 +235,7 @@ class Link:
         """A udpin link answers the peers it heard from (pymavlink's ``clients``): at most
         MAX_PEERS, a new one taking the place of one silent for PEER_TIMEOUT."""
         conn = self.conn
-        if addr is None or not getattr(conn, "udp_server", False):
+        if addr is None or not self.udp_server:
             return
         alive = conn.clients_last_alive
         now = time.time()
@@ -305,6 +321,8 @@ class MavlinkBridge(Observer):
         self.inbox = Inbox(INBOX_SOURCES, LANE_SIZE)
         self._reads = TokenBucket(READ_ANSWERS_PER_S, READ_ANSWERS_BURST)
         self._source_reads = LruDict(READ_SOURCES)  # source -> TokenBucket
+        self._warnings = TokenBucket(WARNINGS_PER_S, WARNINGS_BURST)
+        self._tlog_in = TokenBucket(TLOG_IN_PER_S, TLOG_IN_BURST)
         self._failures = LruDict(MAX_FAILURE_KINDS)  # contained failures, logged once each
         self._decoder = mavlink.MAVLink(None)  # the master thread's (stream slots)
         self.snapshot = Snapshot()
@@ -368,8 +386,7 @@ class MavlinkBridge(Observer):
                 if msg is None or not self._for_us(msg):
                     continue
                 self.counters["received"] += 1
-                if link.tlog is not None:
-                    link.tlog.write(msg.get_msgbuf())
+                self._log_in(link, msg.get_msgbuf())
             self._handle(link, msg)
             if time.perf_counter() > end:
                 self.counters["budget_exhausted"] += 1
@@ -415,7 +432,11 @@ class MavlinkBridge(Observer):
         verified, then counted, answered, queued or dropped; decoded only if the vehicle
         uses it and there is room for it."""
         c = self.counters
-        msg_id, system, component = wire.header(frame)
+        if frame[0] == wire.V2:  # wire.header, inline: this runs for every frame of a flood
+            msg_id, system, component = frame[7] | frame[8] << 8 | frame[9] << 16, frame[5], \
+                frame[6]
+        else:
+            msg_id, system, component = frame[5], frame[3], frame[4]
         if system == SYSTEM_ID and component == COMPONENT_ID:
             c["own_echo"] += 1
             return
@@ -429,13 +450,13 @@ class MavlinkBridge(Observer):
         if kind is None:
             c["unused" if msg_id in mavlink.mavlink_map else "unknown_id"] += 1
             return
-        link.note_peer(addr)
+        if link.udp_server:
+            link.note_peer(addr)
         source = (id(link), addr)  # see inbox.py: an address, not forgeable ids
         if kind == "count":  # HEARTBEAT, REQUEST_DATA_STREAM: counted only
             c["received"] += 1
             c["gcs_heartbeats" if msg_id == 0 else "request_data_stream"] += 1
-            if link.tlog is not None:
-                link.tlog.write(frame)
+            self._log_in(link, frame)
             return
         if kind == "latest":
             self.inbox.put_latest(source, msg_id, (link, frame, True))
@@ -456,14 +477,20 @@ class MavlinkBridge(Observer):
         if msg is None or not self._for_us(msg):
             return
         c["received"] += 1
-        if link.tlog is not None:
-            link.tlog.write(frame)
+        self._log_in(link, frame)
         if kind == "read":
             # reads change nothing: answered here at once, so that a flood of them never
             # queues up ahead of commands, nor costs the master thread its deadlines
             self._handle(link, msg)
         elif not self.inbox.put(source, (link, msg, False)):
             c["dropped"] += 1
+
+    def _log_in(self, link: Link, frame) -> None:
+        if link.tlog is not None:
+            if self._tlog_in.take():
+                link.tlog.write(frame)
+            else:
+                self.counters["tlog_skipped"] += 1
 
     def _decode(self, link: Link, frame: bytes, decoder):
         try:
@@ -522,10 +549,14 @@ class MavlinkBridge(Observer):
 
     def statustext(self, text: str, severity=mavlink.MAV_SEVERITY_INFO) -> None:
         """A STATUSTEXT; a text longer than 50 bytes goes out in chunks (MAVLink 2 id and
-        chunk_seq), as clients reassemble them."""
+        chunk_seq), as clients reassemble them. Warnings (refusals) go out at most
+        WARNINGS_PER_S a second (beyond: kept in ``statustexts``, counted, not sent)."""
         self.statustexts.append(text)
         if len(self.statustexts) > 4000:  # a flood of refusals must not grow it forever
             del self.statustexts[:2000]
+        if severity <= mavlink.MAV_SEVERITY_WARNING and not self._warnings.take():
+            self.counters["statustext_suppressed"] += 1
+            return
         data = text.encode()[:50 * 20]
         if len(data) <= 50:
             self._broadcast(mavlink.MAVLink_statustext_message(severity, data))

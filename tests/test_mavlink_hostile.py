@@ -296,7 +296,8 @@ FLOAT_ITEM_FRAMES = [mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                      mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT]
 #: name -> (set-up messages, the request with a value in the named field, the values
 #: that MAVLink gives no meaning to there, the answer expected: "ack" a refusing
-#: COMMAND_ACK, "mission" a refusing MISSION_ACK, "param" PARAM_ERROR, "text" a STATUSTEXT)
+#: COMMAND_ACK, "mission" a refusing MISSION_ACK, "param" PARAM_ERROR, "text" a STATUSTEXT,
+#: None no answer (MANUAL_CONTROL has none))
 CASES = {
     "ARM_DISARM.param1": ([], lambda v, x: cmd(400, x), HOSTILE_FLOATS + [0.5, 2.0], "ack"),
     "NAV_TAKEOFF.param7": ([], lambda v, x: cmd(22, 0, 0, 0, NAN, NAN, NAN, x), [INF, -INF] + HUGE,
@@ -388,9 +389,8 @@ def test_a_hostile_value_in_a_used_field_is_refused_and_changes_nothing(flying, 
         assert b.mission_upload is None  # the refused upload is over
     elif answer == "param":
         assert of_type(sent, "PARAM_ERROR"), sent
-    elif answer == "text":
-        assert any("rejected" in m.text.decode(errors="replace") if isinstance(m.text, bytes)
-                   else "rejected" in m.text for m in of_type(sent, "STATUSTEXT")), sent
+    elif answer == "text":  # STATUSTEXT (sent unless too many warnings come at once)
+        assert "rejected" in b.statustexts[-1], b.statustexts[-3:]
     assert_sane(b)
     assert_answers(v)
     if b.mode != "hold":

@@ -154,6 +154,7 @@ class RecordingLink:
     url = "recording"
     tlog = None
     verifier = None
+    udp_server = False
 
     def __init__(self):
         self.decoder = mavutil.mavlink.MAVLink(None)
