@@ -78,7 +78,7 @@ def fuzzed(rng: random.Random, frames: list[bytes]) -> bytes:
         if msgid in mavlink.mavlink_map:
             crc = mavlink.x25crc(bytes(f[1:-2]) + bytes([mavlink.mavlink_map[msgid].crc_extra]))
             f[-2:] = crc.crc.to_bytes(2, "little")
-    elif r < 0.6:
+    elif r < 0.6 and len(f) > 1:
         f = f[:rng.randrange(1, len(f))]
     elif r < 0.8:
         f[rng.randrange(len(f))] ^= 1 << rng.randrange(8)
