@@ -459,7 +459,8 @@ class MavlinkBridge(Observer):
             self._log_in(link, frame)
             return
         if kind == "latest":
-            self.inbox.put_latest(source, msg_id, (link, frame, True))
+            self.inbox.put_latest(source, (msg_id, wire.target_byte(frame, msg_id)),
+                                  (link, frame, True))
             return
         if kind == "read":
             cost = len(self.params.order) if msg_id == wire.PARAM_REQUEST_LIST_ID else 1

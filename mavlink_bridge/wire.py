@@ -47,6 +47,20 @@ KINDS_BY_NAME = {
 KINDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): k for n, k in KINDS_BY_NAME.items()}
 NAMES = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in KINDS_BY_NAME}
 PARAM_REQUEST_LIST_ID = mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST
+#: Where the target system byte of a ``latest`` message is in its payload (MAVLink orders
+#: fields by size): a slot is kept per message and target, so that setpoints for another
+#: vehicle on the same link do not replace this vehicle's.
+TARGET_OFFSET = {mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: 50,
+                 mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: 50,
+                 mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL: 10}
+
+
+def target_byte(frame, msg_id: int) -> int:
+    """The target system of a ``latest`` frame, read from its payload (0 where MAVLink 2
+    truncated the payload's trailing zeros)."""
+    start = 10 if frame[0] == V2 else 6
+    i = start + TARGET_OFFSET[msg_id]
+    return frame[i] if i < start + frame[1] else 0
 
 
 def header(frame) -> tuple[int, int, int]:

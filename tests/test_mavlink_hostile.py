@@ -496,3 +496,21 @@ def test_a_failing_handler_is_contained_counted_logged_once_and_answered(caplog,
         assert_answers(v)
     finally:
         v.close()
+
+
+def test_only_the_latest_setpoint_of_a_point_is_flown_and_not_another_vehicles():
+    """Setpoints are a stream: of those arriving between two points, the latest for this
+    vehicle is flown; one for another vehicle on the same link, after it, does not
+    replace it."""
+    v = SteppedVehicle()
+    try:
+        take_off(v)
+        _prepare(v, OFFBOARD)
+        other = _setpoint(x=0.9)
+        other.target_system = 7
+        v.step(pack(_setpoint(x=0.1)), pack(_setpoint(x=0.3)), pack(other))
+        ref = v.bridge.reference.reference
+        assert (ref.x, ref.y, ref.z) == pytest.approx((0.3, -0.1, 0.6)), ref
+        assert v.bridge.counters["other_system"] == 1
+    finally:
+        v.close()
