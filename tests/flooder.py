@@ -6,8 +6,12 @@ tests and bench/bench_fuzz_serve.py), so that the vehicle's process keeps its ow
 The ground station binds GCS_PORT (where the vehicle sends: udpout) and learns the
 vehicle's address from its first datagram. Then COUNT datagrams of KIND go to the vehicle
 from another socket at RATE a second (paced in batches of at most 1 ms worth; 0: as fast
-as possible), and, with KIND "mixed", the ground station sends a command every 0.2 s
-during the flood and three right after it, each timed to its COMMAND_ACK (1.5 s at most).
+as possible), and, with KIND "mixed", the ground station sends a command 0.2 s after the
+last one was answered during the flood, and three at once right after it, each timed
+from its first sending to its COMMAND_ACK (1.5 s at most). As MAVLink's command protocol
+has it, an unanswered command is sent again (every 0.25 s, ``confirmation`` counting
+up): a datagram the kernel dropped under the flood is not the vehicle's refusal. The
+commands cycle through harmless ones, so that a late ACK is not taken for the next.
 What arrives is counted from raw bytes; only COMMAND_ACKs are decoded. The report is one
 JSON line.
 
@@ -122,16 +126,29 @@ def main() -> None:
                 if m.target_system == 255:
                     acks.setdefault(m.command, []).append((time.perf_counter(), m.result))
 
-    timed = []  # (command, sent at, "during" | "after")
+    timed = []  # [command, first sent at, "during" | "after", params, sendings, last sent]
+
+    def send(c):
+        c[4] += 1
+        c[5] = time.perf_counter()
+        gcs.sendto(bytes(mavlink.MAVLink_command_long_message(1, 1, c[0], c[4] - 1, *c[3])
+                         .pack(gcs_mav)), vehicle)
 
     def command(cmd, *p, when="during"):
-        p = list(p) + [0.0] * (7 - len(p))
-        gcs.sendto(bytes(mavlink.MAVLink_command_long_message(1, 1, cmd, 0, *p).pack(gcs_mav)),
-                   vehicle)
-        timed.append((cmd, time.perf_counter(), when))
+        c = [cmd, time.perf_counter(), when, list(p) + [0.0] * (7 - len(p)), 0, 0.0]
+        timed.append(c)
+        send(c)
+
+    def resend():
+        for c in timed:
+            now = time.perf_counter()
+            if not _answered(acks, c) and now - c[5] >= 0.25 and now - c[1] < 1.5:
+                send(c)
+
+    cycle = [(178, 0, -1), (410,), (520, 1), (512, 148)]  # no speed change, home, caps, ...
 
     t0 = time.perf_counter()
-    sent, next_cmd = 0, t0 + 0.1
+    sent, next_cmd, wait_from = 0, t0 + 0.1, None
     while sent < count:
         now = time.perf_counter()
         due = count if rate <= 0 else min(count, int(rate * (now - t0)) + 1)
@@ -149,32 +166,40 @@ def main() -> None:
                 pass
             sent += 1
         poll()
-        if kind == "mixed" and now >= next_cmd:
+        if kind == "mixed":
+            resend()
             last = timed[-1] if timed else None
-            if last is None or _answered(acks, last) or now - last[1] > 1.5:
-                command(178, 0, -1)  # DO_CHANGE_SPEED, speed -1: no change
-                next_cmd = now + 0.2
+            if last is not None and wait_from is None and \
+                    (_answered(acks, last) or now - last[1] > 1.5):
+                wait_from = now
+            if (last is None and now >= next_cmd) or \
+                    (wait_from is not None and now - wait_from >= 0.2):
+                command(*cycle[len(timed) % len(cycle)])
+                wait_from = None
         if rate > 0:
             time.sleep(0.0005)
     elapsed = time.perf_counter() - t0
     if kind == "mixed":
-        command(410, when="after")  # GET_HOME_POSITION
-        command(520, 1, when="after")  # REQUEST_AUTOPILOT_CAPABILITIES
-        command(178, 0, -1, when="after")
+        # not in the cycle; each changes nothing: ATTITUDE's default rate, hold (the mode
+        # it is in), land (denied: not armed)
+        command(511, 30, 0, when="after")
+        command(176, 1, 4, 3, when="after")
+        command(21, when="after")
     end = time.perf_counter() + 1.5
     while time.perf_counter() < end:
         poll()
+        resend()
         time.sleep(0.001)
     latencies = {"during": [], "after": []}
     used = set()
-    for cmd, at, when in timed:  # each command takes the first ACK of its kind after it
+    for cmd, at, when, _, _, _ in timed:  # each takes the first ACK of its kind after it
         answer = next(((i, t - at) for i, (t, _) in enumerate(acks.get(cmd, []))
                        if t >= at and (cmd, i) not in used), None)
         if answer is not None:
             used.add((cmd, answer[0]))
         latencies[when].append(None if answer is None else round(answer[1], 4))
     print(json.dumps({"sent": sent, "elapsed": elapsed, "received": received,
-                      "latencies": latencies}), flush=True)
+                      "latencies": latencies, "sendings": [c[4] for c in timed]}), flush=True)
 
 
 def _answered(acks, c) -> bool:

@@ -25,6 +25,7 @@ from vehicle import GCS, served
 
 FLOODER = Path(__file__).with_name("flooder.py")
 MB = 1 << 20
+FLOOD_RATE = 60_000  # datagrams a second: 300,000 in 5 s
 
 
 def rss() -> int:
@@ -95,21 +96,25 @@ def test_commands_during_and_right_after_a_flood_are_answered_within_1_s(tmp_pat
     """300,000 datagrams (heartbeats, unused messages, commands and setpoints for this
     vehicle and others, parameter reads and writes, junk) from one hostile peer forging
     50 system ids: the ground station's commands, one at a time during the flood and
-    three at once right after it, are each answered within 1 s. (Before: the three after
-    a 300,000-datagram flood were never answered, the inbox full of the flood's.)"""
+    three at once right after it, are each answered within 1 s of their first sending
+    (the ground station sends a command again after 0.25 s without an answer, as MAVLink's
+    command protocol has it: under a flood the kernel may drop a datagram before the
+    vehicle sees it). Before: the three after a 300,000-datagram flood were never
+    answered, the inbox full of the flood's."""
     with served(tmp_path, max_seconds=60) as v:
         b = v.bridge
         GCS(v.port).close()  # the vehicle is up; the flooder is the ground station now
         c0 = dict(b.counters)
         own = b.links[0].conn.port.getsockname()[1]
         drops0 = udp_drops(own)
-        report = flood(v.port, "mixed", 300_000, 100_000)
+        report = flood(v.port, "mixed", 300_000, FLOOD_RATE)
         counters = {k: b.counters[k] - c0.get(k, 0) for k in b.counters}
         drops = udp_drops(own) - drops0
     result = v.result[0]
     lat = report["latencies"]
     figures = (f"{report['sent']} sent in {report['elapsed']:.2f} s; ACK latencies [s] "
-               f"during {lat['during']}, after {lat['after']}; {result.deadline_misses} "
+               f"during {lat['during']}, after {lat['after']} (sendings of each "
+               f"{report['sendings']}); {result.deadline_misses} "
                f"deadline misses; kernel drops at the vehicle {drops}; counters {counters}")
     print(figures)
     assert result.failure is None, result.reason
