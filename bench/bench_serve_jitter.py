@@ -40,7 +40,9 @@ addressed to system 1 at --rate messages per second, in batches paced on its clo
 most 10 ms worth at a time, about 1 ms apart).
 
 Phases (each --duration seconds): alone (default streams), interval (ATTITUDE at
---attitude-hz), flood-heartbeat, flood-param.
+--attitude-hz), flood-heartbeat, flood-param. (The vehicle answers at most 1,000 reads a
+second from one source, bridge.READ_ANSWERS_PER_S_PER_SOURCE: in flood-param the rest
+is dropped unparsed and counted, not answered.)
 
     python bench/bench_serve_jitter.py [--duration 60] [--rate 10000]
         [--flood-in process|thread] [--phases alone,interval,flood-heartbeat,flood-param]
