@@ -106,9 +106,10 @@ def upload(v: SteppedVehicle, items) -> list:
     return sent
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def flying():
-    """Armed, holding 0.5 m above home, with a two-waypoint mission stored."""
+    """Armed, holding 0.5 m above home, with a two-waypoint mission stored: one vehicle
+    for all the examples of a test."""
     v = SteppedVehicle()
     take_off(v)
     home = v.bridge.home
@@ -224,8 +225,8 @@ def for_us(msg) -> bool:
     return target in (0, 1) and getattr(msg, "target_component", 0) in (0, 1)
 
 
-@settings(max_examples=300, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=600, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(st.lists(hostile_message(), min_size=1, max_size=3))
 def test_any_value_in_any_field_is_contained_and_the_vehicle_answers(flying, msgs):
     v, b = flying, flying.bridge
@@ -369,7 +370,7 @@ def _prepare(v, setup):
 
 
 @settings(max_examples=250, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(hostile_request())
 def test_a_hostile_value_in_a_used_field_is_refused_and_changes_nothing(flying, case):
     name, value = case
