@@ -432,7 +432,7 @@ class MavlinkBridge(Observer):
         verified, then counted, answered, queued or dropped; decoded only if the vehicle
         uses it and there is room for it."""
         c = self.counters
-        if frame[0] == wire.V2:  # wire.header, inline: this runs for every frame of a flood
+        if frame[0] == wire.V2:  # the header's ids (this runs for every frame of a flood)
             msg_id, system, component = frame[7] | frame[8] << 8 | frame[9] << 16, frame[5], \
                 frame[6]
         else:

@@ -63,13 +63,6 @@ def target_byte(frame, msg_id: int) -> int:
     return frame[i] if i < start + frame[1] else 0
 
 
-def header(frame) -> tuple[int, int, int]:
-    """(message id, system, component) of a whole frame (see split)."""
-    if frame[0] == V2:
-        return frame[7] | frame[8] << 8 | frame[9] << 16, frame[5], frame[6]
-    return frame[5], frame[3], frame[4]
-
-
 def frame_length(buf, i: int) -> int:
     """The length of the frame starting at buf[i] (a marker), 0 if its header is not all
     there yet."""
