@@ -23,10 +23,15 @@ from vehicle import GCS, served
 
 KEY = hashlib.sha256(b"quadcosim signing test key").digest()
 WRONG = hashlib.sha256(b"another key").digest()
-NOW = int((time.time() - EPOCH_2015) * 100_000)
 
 
-def signer(key=KEY, link_id=3, stamp=NOW, system=255, component=190):
+def now() -> int:
+    """The signing timestamp of the wall clock (10 us units since 2015)."""
+    return int((time.time() - EPOCH_2015) * 100_000)
+
+
+def signer(key=KEY, link_id=3, stamp=None, system=255, component=190):
+    stamp = now() if stamp is None else stamp
     mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
     mav.signing.secret_key = key
     mav.signing.sign_outgoing = True
@@ -65,7 +70,7 @@ def test_a_forged_timestamp_does_not_move_the_stream():
 def test_a_wrong_key_with_a_later_timestamp_does_not_move_the_stream():
     v, mav = Verifier(KEY), signer()
     assert v.check(heartbeat(mav)) is None
-    assert v.check(heartbeat(signer(WRONG, stamp=NOW + 10**9))) == "bad_signature"
+    assert v.check(heartbeat(signer(WRONG, stamp=now() + 10**9))) == "bad_signature"
     assert v.check(heartbeat(mav)) is None
 
 
@@ -75,8 +80,8 @@ def test_unsigned_frames_and_old_new_streams_are_refused():
         mavlink.MAVLink(None, 255, 190)))
     assert v.check(plain) == "unsigned"
     # a new stream more than a minute behind the local timestamp is a replay of old traffic
-    assert v.check(heartbeat(signer(stamp=NOW - 61 * 100_000))) == "stale_stream"
-    assert v.check(heartbeat(signer(stamp=NOW - 50 * 100_000))) is None
+    assert v.check(heartbeat(signer(stamp=now() - 61 * 100_000))) == "stale_stream"
+    assert v.check(heartbeat(signer(stamp=now() - 50 * 100_000))) is None
 
 
 def test_the_streams_kept_are_bounded():
