@@ -518,3 +518,27 @@ def test_a_ground_station_that_vanishes_and_comes_back_is_served(tmp_path):
     assert len(hbs) >= 2, "the heartbeat is 1 Hz"
     assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
     assert param is not None
+
+
+def test_several_frames_in_one_datagram_and_mavlink_1_frames_are_read(tmp_path):
+    """Some senders pack several frames into one datagram; MAVLink 1 frames are valid
+    input too (the vehicle answers in MAVLink 2)."""
+    from pymavlink.dialects.v10 import common as mavlink1
+
+    with served(tmp_path, max_seconds=20) as v:
+        gcs = GCS(v.port)
+        addr = vehicle_address(gcs)
+        two = frame(mavlink.MAVLink_param_request_read_message(1, 1, b"QC_ACC_RAD", -1)) + \
+            frame(command_long(mavlink.MAV_CMD_GET_HOME_POSITION))
+        v1 = bytes(mavlink1.MAVLink_param_request_read_message(1, 1, b"COM_RC_LOSS_T", -1)
+                   .pack(mavlink1.MAVLink(None, 255, 190)))
+        assert v1[0] == mavlink.PROTOCOL_MARKER_V1
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(two, addr)
+            s.sendto(b"\x00junk" + v1, addr)
+        got = gather(gcs, ["PARAM_VALUE", "COMMAND_ACK"],
+                     lambda ms: len(ms) >= 3, 3)
+        gcs.close()
+    names = sorted(m.param_id for m in got if m.get_type() == "PARAM_VALUE")
+    assert names == ["COM_RC_LOSS_T", "QC_ACC_RAD"], got
+    assert acks(got, mavlink.MAV_CMD_GET_HOME_POSITION), got
