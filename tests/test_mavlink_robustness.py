@@ -13,9 +13,6 @@ with ``RunResult.deadline_misses`` (the master counts a point whose step ended a
 next point was due) and with the wall time of each communication point, taken by an
 observer placed first among the master's observers (its lateness is measured from the
 earliest point, so the smallest wake-up latency, about 0.1 ms, is not in it).
-
-The test marked xfail pins a known limit of the bridge (see its reason); it is strict, so
-it turns into a failure when the limit is lifted, and the marker is removed.
 """
 
 from __future__ import annotations
