@@ -10,8 +10,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from . import proof
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
+from .system import record_columns
 
 #: results.csv: column -> "unit.variable" (an output, or else an input). SI units, the
 #: paper's frame (z up). The reference is what the controller was given (by the
@@ -155,14 +157,6 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
     def peak(name):
         return max((abs(v) for v in data[name]), default=None)
 
-    phases = {}
-    for a, M in (("theta", c.gains().M_theta), ("phi", c.gains().M_phi)):
-        phases[a] = {
-            "T1": _last_violation(t, [abs(v) <= M[1] for v in data[f"{a}_dot"]]),
-            "T2": _last_violation(t, [abs(v) <= M[2] for v in data[f"nu1_{a}"]]),
-            "T3": _last_violation(t, [abs(v) <= M[3] for v in data[f"nu2_{a}"]]),
-            "M": list(M),
-        }
     after = exp.tracking_after if exp else 0.0
     tracking = [herr[i] for i in range(n) if t[i] >= after]
     return {
@@ -182,9 +176,8 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
                  "tau_theta": peak("tau_theta"), "tau_phi": peak("tau_phi"),
                  "tau_psi": peak("tau_psi"), "u": peak("u"),
                  "min_z": min(data["z"], default=None), "max_z": max(data["z"], default=None)},
-        "saturation_time": {f"{a}{i}": T * sum(data[f"sat{i}_{a}"])
-                            for a in ("theta", "phi") for i in range(1, 5)},
-        "proof_phases": phases,
+        # saturation, saturation_time, proof_phases (cosim/proof.py)
+        **proof.analyse(data, {"theta": c.gains().M_theta, "phi": c.gains().M_phi}, c.g, T),
         "wall_time": result.wall_time,
         "realtime_factor": result.realtime_factor,
         "deadline_misses": result.deadline_misses,
@@ -209,18 +202,32 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    columns = COLUMNS
-    if any(u.name == "vehicle" for u in units):
-        columns = {**COLUMNS, **VEHICLE_COLUMNS}
-    recorder = Recorder(out / "results.csv" if out else None, columns,
+    declared = bool(scenario.connections)
+    columns = record_columns(units, connections, declared, COLUMNS)
+    if not declared and any(u.name == "vehicle" for u in units):
+        columns = {**columns, **VEHICLE_COLUMNS}
+    recorder = Recorder(out / "results.csv" if out else None, columns=columns,
                         flush_every=1 if realtime else 50)
     obs: list[Observer] = [recorder, *(observers or [])]
+    summary_recorder = None
+    if declared:  # what the summary reads, where the declared system has it (memory only)
+        by_name = {u.name: u for u in units}
+        unit_of = {k: by_name.get(ref.partition(".")[0]) for k, ref in COLUMNS.items()}
+        extra = {k: ref for k, ref in COLUMNS.items() if k not in columns
+                 and ref.partition(".")[2] in (*getattr(unit_of[k], "OUTPUTS", ()),
+                                               *getattr(unit_of[k], "INPUTS", ()))}
+        summary_recorder = Recorder(None, columns=extra)
+        obs.append(summary_recorder)
     n = scenario.simulation.n_steps
     if progress is not False:
         obs.append(Progress(n, float(T), enabled=progress))
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
-    summary = summarize(recorder.data, scenario, result)
+    data = recorder.data
+    if summary_recorder is not None:  # absent quantities are NaN in the summary
+        n_rows = len(data["time"])
+        data = {**{k: [math.nan] * n_rows for k in COLUMNS}, **summary_recorder.data, **data}
+    summary = summarize(data, scenario, result)
     vehicle = master.by_name.get("vehicle")
     if vehicle is not None:
         summary["vehicle"] = vehicle.report()
@@ -229,7 +236,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         files.append(out / "results.csv")
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         files.append(out / "summary.json")
-        if figures:
+        if figures and not declared:  # fig4 and fig5 plot the built-in loop's columns
             from .plots import write_figures
 
             c = scenario.controller

@@ -40,7 +40,7 @@ class PlantError(RuntimeError):
 
 def unpacked(fmu: str | os.PathLike) -> Path:
     """Extract an FMU once into the cache (keyed by file name), atomically."""
-    fmu = Path(fmu)
+    fmu = Path(fmu).absolute()
     target = cache_dir() / "unpacked" / fmu.stem
     if fmu.parent != cache_dir():  # not a hash-named cache file: key by content too
         st = fmu.stat()
@@ -192,7 +192,7 @@ class Plant:
                                [_VRS["in_contact"]])[0])
 
     def step(self, h: float) -> None:
-        """Advance one communication step of h seconds (a multiple of solver_step)."""
+        """Advance one communication step of h > 0 seconds."""
         self._call("fmi2DoStep", self._slave.doStep, currentCommunicationPoint=self.time,
                    communicationStepSize=h)
         self.time += h

@@ -13,9 +13,6 @@ with ``RunResult.deadline_misses`` (the master counts a point whose step ended a
 next point was due) and with the wall time of each communication point, taken by an
 observer placed first among the master's observers (its lateness is measured from the
 earliest point, so the smallest wake-up latency, about 0.1 ms, is not in it).
-
-The test marked xfail pins a known limit of the bridge (see its reason); it is strict, so
-it turns into a failure when the limit is lifted, and the marker is removed.
 """
 
 from __future__ import annotations
@@ -260,6 +257,7 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
         before = len(b.statustexts)
         for sp in [(math.nan, 0, -1), (0, math.inf, -1), (0, 0, math.nan), (0, 0, -math.inf)]:
             gcs.mav.send(setpoint_local(*sp))
+            time.sleep(2 * T)  # a stream: only the latest setpoint of a point is looked at
         values = dict(b.params.values)
         gcs.mav.send(param_set("MIS_TAKEOFF_ALT", math.nan))
         gcs.mav.send(param_set("QC_A_Z1", math.inf))
@@ -271,7 +269,8 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
         assert b.params.values == values
         assert b.reference.reference is ref, "a non-finite setpoint must not be flown"
         texts = b.statustexts[before:]
-        assert sum("setpoint rejected: not finite" in s for s in texts) == 4, texts
+        assert sum(s.startswith("setpoint rejected") and "not finite" in s
+                   for s in texts) == 4, texts
         assert sum(s.startswith("param rejected") for s in texts) == 4, texts
         assert gcs.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 3).result == \
             mavlink.MAV_RESULT_ACCEPTED  # back to hold
@@ -516,3 +515,27 @@ def test_a_ground_station_that_vanishes_and_comes_back_is_served(tmp_path):
     assert len(hbs) >= 2, "the heartbeat is 1 Hz"
     assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
     assert param is not None
+
+
+def test_several_frames_in_one_datagram_and_mavlink_1_frames_are_read(tmp_path):
+    """Some senders pack several frames into one datagram; MAVLink 1 frames are valid
+    input too (the vehicle answers in MAVLink 2)."""
+    from pymavlink.dialects.v10 import common as mavlink1
+
+    with served(tmp_path, max_seconds=20) as v:
+        gcs = GCS(v.port)
+        addr = vehicle_address(gcs)
+        two = frame(mavlink.MAVLink_param_request_read_message(1, 1, b"QC_ACC_RAD", -1)) + \
+            frame(command_long(mavlink.MAV_CMD_GET_HOME_POSITION))
+        v1 = bytes(mavlink1.MAVLink_param_request_read_message(1, 1, b"COM_RC_LOSS_T", -1)
+                   .pack(mavlink1.MAVLink(None, 255, 190)))
+        assert v1[0] == mavlink.PROTOCOL_MARKER_V1
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(two, addr)
+            s.sendto(b"\x00junk" + v1, addr)
+        got = gather(gcs, ["PARAM_VALUE", "COMMAND_ACK"],
+                     lambda ms: len(ms) >= 3, 3)
+        gcs.close()
+    names = sorted(m.param_id for m in got if m.get_type() == "PARAM_VALUE")
+    assert names == ["COM_RC_LOSS_T", "QC_ACC_RAD"], got
+    assert acks(got, mavlink.MAV_CMD_GET_HOME_POSITION), got
