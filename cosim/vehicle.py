@@ -59,6 +59,8 @@ ALT_REACHED = 0.05
 SETTLED_SPEED = 0.05
 #: How fast the vehicle descends to land at most [m/s]
 LAND_SPEED_MAX = 0.3
+#: Headings the vehicle takes, at most this far from 0 [rad]
+MAX_YAW = 100.0
 #: Orbit radii [m]
 ORBIT_RADIUS = (0.1, 100.0)
 #: The command log keeps this many entries (the rest are counted)
@@ -145,8 +147,8 @@ class MissionItem:
             v = getattr(self, name)
             if v is not None and not (math.isfinite(v) and lo <= v <= hi):
                 return f"{name} = {v:g} is outside [{lo:g}, {hi:g}]"
-        if self.yaw is not None and not math.isfinite(self.yaw):
-            return f"yaw = {self.yaw} is not finite"
+        if self.yaw is not None and not abs(self.yaw) <= MAX_YAW:  # NaN fails too
+            return f"yaw = {self.yaw:g} is outside [-{MAX_YAW:g}, {MAX_YAW:g}] rad"
         return None
 
 
@@ -460,6 +462,8 @@ class VehicleUnit:
             return denied(f"Takeoff denied: altitude {altitude:.2f} m")
         if yaw is not None and not math.isfinite(yaw):
             return denied("Takeoff denied: yaw not finite")
+        if yaw is not None and abs(yaw) > MAX_YAW:
+            return denied("Takeoff denied: yaw out of range")
         self.takeoff_alt, self.takeoff_yaw = altitude, yaw
         self._enter(FlightMode.TAKEOFF)
         self._start_takeoff()
@@ -496,7 +500,8 @@ class VehicleUnit:
         x = sx if x is None else x
         y = sy if y is None else y
         z = sz if z is None else z
-        if math.hypot(x, y) > MAX_RANGE or not 0.05 <= z <= MAX_ALT:
+        if math.hypot(x, y) > MAX_RANGE or not 0.05 <= z <= MAX_ALT or \
+                (psi is not None and abs(psi) > MAX_YAW):
             return denied("Reposition denied: out of range")
         self._enter(FlightMode.HOLD)
         self._leg((x, y, z), self.params.values["QC_MIS_SPEED"],
@@ -575,7 +580,7 @@ class VehicleUnit:
         if not all(math.isfinite(v) for v in (x, y, z, psi)):
             self._text("setpoint rejected: not finite", "warning")
             return denied("setpoint rejected: not finite")
-        if z < 0 or z > MAX_ALT or math.hypot(x, y) > MAX_RANGE:
+        if z < 0 or z > MAX_ALT or math.hypot(x, y) > MAX_RANGE or abs(psi) > MAX_YAW:
             self._text("setpoint rejected: out of range", "warning")
             return denied("setpoint rejected: out of range")
         self._ref = Hold(x, y, z, psi)

@@ -643,10 +643,12 @@ REFUSALS = [
     (0.2, "goto", {"x": 0.0}, "Reposition denied: not armed"),
     (0.2, "arm", {"now": True}, "arm: got an unexpected keyword argument 'now'"),
     (0.2, "orbit", {"radius": 1.0}, "Orbit denied: not armed"),
+    (0.2, "takeoff", {"yaw": 1e15}, "Takeoff denied: yaw out of range"),
     (4.0, "arm", {}, None),  # armed already: accepted, nothing to do
     (4.0, "rtl", {"force": True}, "rtl: got an unexpected keyword argument 'force'"),
     (4.0, "goto", {"x": 0.0, "y": 0.0, "z": 500.0}, "Reposition denied: out of range"),
     (4.0, "goto", {"x": math.nan, "y": 0.0, "z": 1.0}, "Reposition denied: position not finite"),
+    (4.0, "goto", {"x": 0.0, "y": 0.0, "z": 1.0, "psi": 1e15}, "Reposition denied: out of range"),
     (4.0, "disarm", {}, "Disarming denied: in the air"),
     (4.0, "orbit", {"radius": 500.0}, "Orbit denied: radius 500 m outside [0.1, 100]"),
     (4.0, "orbit", {"x": math.nan}, "Orbit denied: not finite"),
@@ -673,7 +675,7 @@ def test_every_refusal_has_a_reason_and_changes_nothing(fmu_path):
     assert f.pos(-1) == pytest.approx((0.0, 0.0, 0.5), abs=0.02)
     assert f.vehicle.armed and f.mode_at(-1) is FlightMode.HOLD
     logged = [c["command"] for c in f.vehicle.log]
-    assert "manual_control" not in logged and logged.count("goto") == 4
+    assert "manual_control" not in logged and logged.count("goto") == 5
 
 
 def test_arming_in_the_air_needs_force(fmu_path):
