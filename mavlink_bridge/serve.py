@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from quadcosim.cosim.master import Master
-from quadcosim.cosim.run import Recorder
+from quadcosim.cosim.run import COLUMNS, VEHICLE_COLUMNS, Recorder
 from quadcosim.cosim.scenario import Scenario
 
 from .bridge import DEFAULT_HOME, MavlinkBridge
@@ -35,20 +35,22 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
                    realtime: float = 1.0, signing_key: bytes | None = None,
                    stop_after: float | None = None, on_ready=None):
     """Run until SIGINT/SIGTERM (or ``stop_after`` wall-clock seconds): the vehicle
-    starts on the ground, disarmed, at the scenario's initial x, y. Returns the
-    RunResult and the bridge; results.csv and the .tlog are in out_dir."""
+    starts on the ground, disarmed, at the scenario's initial x, y (a scenario that
+    commands its vehicle, such as a mission, keeps its script: it flies as
+    ``quadcosim run`` flies it). Returns the RunResult and the bridge; results.csv and the
+    .tlog are in out_dir."""
     i = scenario.initial
+    flown = scenario.has_vehicle  # its script commands the vehicle: they run live too
     scenario = scenario.model_copy(update={
         "initial": i.model_copy(update={"z": 0.0, "theta": 0.0, "phi": 0.0}),
-        "script": []})
-    units, conns = scenario.build()
-    ctl = next(u for u in units if u.name == "controller")
-    ctl.armed = False
+        "script": scenario.script if flown else []})
+    units, conns = scenario.build(vehicle=True)
     out = Path(out_dir)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     bridge = MavlinkBridge(urls, home=home, autopilot=autopilot,
                            tlog=out / f"{scenario.name}-{stamp}.tlog", signing_key=signing_key)
-    recorder = Recorder(out / "results.csv", flush_every=14, keep=False)
+    recorder = Recorder(out / "results.csv", {**COLUMNS, **VEHICLE_COLUMNS}, flush_every=14,
+                        keep=False)
     master = Master(units, conns, step=scenario.simulation.T, observers=[recorder, bridge],
                     realtime=realtime)
     stop_requests = []
@@ -76,7 +78,7 @@ def serve_scenario(scenario: Scenario, urls: list[str], *, home=DEFAULT_HOME,
     try:
         if on_ready is not None:
             on_ready(master, bridge)
-        result = master.run(None)
+        result = master.run(None, script=scenario.script_runner(scenario.simulation.T))
     finally:
         gc.unfreeze()
         sys.setswitchinterval(switch)

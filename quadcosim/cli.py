@@ -371,8 +371,8 @@ def _run(args: argparse.Namespace) -> int:
 
         from quadcosim.mavlink_bridge.bridge import MavlinkBridge
 
-        bridge = MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog",
-                               armed=True, take_reference=False)
+        # a scenario with a vehicle takes commands; without one, the run streams
+        bridge = MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog")
         observers.append(bridge)
     try:
         with _StopOnSignals() as stop:

@@ -141,8 +141,10 @@ def test_frames_on_the_wire_follow_the_plant(vehicle):
     gp = g.wait("GLOBAL_POSITION_INT", 3)
     lat, lon, _ = frames.global_from_ned(b.home, lp.x, lp.y, lp.z)
     assert gp.lat == pytest.approx(lat * 1e7, abs=2) and gp.lon == pytest.approx(lon * 1e7, abs=2)
-    home = g.wait("HOME_POSITION", 4)
-    assert home.latitude == frames.degE7(b.home[0])
+    home = g.wait("HOME_POSITION", 4)  # where the vehicle arms, at first where it starts
+    hlat, hlon, halt = frames.global_from_ned(b.home, *frames.ned_from_paper(*b.vehicle.home))
+    assert (home.latitude, home.longitude, home.altitude) == \
+        (frames.degE7(hlat), frames.degE7(hlon), frames.mm(halt))
 
 
 def test_arm_takeoff_offboard_setpoint_and_land(vehicle):

@@ -27,8 +27,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
-from quadcosim.mavlink_bridge import frames
-from quadcosim.mavlink_bridge.bridge import MavlinkBridge
+from quadcosim.mavlink_bridge import command_protocol, frames
+from quadcosim.mavlink_bridge.bridge import DISPATCH, MavlinkBridge
 
 from vehicle import SteppedVehicle
 
@@ -45,9 +45,9 @@ HANDLED = ["HEARTBEAT", "REQUEST_DATA_STREAM", "PARAM_REQUEST_READ", "PARAM_REQU
            "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
            "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "MANUAL_CONTROL"]
 #: The commands it supports (docs/mavlink.md), by MAVLink number
-COMMANDS = [400, 22, 21, 176, 300, 192, 511, 512, 520, 410, 178]
+COMMANDS = [400, 22, 21, 20, 176, 300, 192, 511, 512, 520, 410, 178]
 MODES = {"manual", "stabilized", "altctl", "posctl", "offboard", "takeoff", "hold", "mission",
-         "land"}
+         "rtl", "land"}
 INT_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
               "int16_t": (-32768, 32767), "uint32_t": (0, 2**32 - 1),
               "int32_t": (-2**31, 2**31 - 1)}
@@ -123,16 +123,16 @@ def state(b: MavlinkBridge):
     """What the vehicle does: everything a request may change."""
     c = b.controller
     return {"mode": b.mode, "armed": b.armed, "takeoff_alt": b.takeoff_alt, "landed": b.landed,
-            "reference": id(b.reference.reference), "params": dict(b.params.values),
-            "mission": (id(b.mission), len(b.mission)), "current": b.mission_current,
-            "intervals": dict(b.intervals), "manual": dict(b.manual),
+            "reference": id(b.vehicle.trajectory), "params": dict(b.params.values),
+            "mission": (id(b.mission), len(b.mission)), "current": b.vehicle.mission_current,
+            "intervals": dict(b.intervals), "manual": dict(b.vehicle.stick),
             "axes": dict(c.modes), "controller_armed": c.armed, "gains": c.gains}
 
 
 def assert_sane(b: MavlinkBridge):
     assert b.counters["failures"] == 0, "a handler raised (contained)"
     assert b.mode in MODES
-    ref = b.reference.reference
+    ref = b.vehicle.trajectory
     pts = getattr(ref, "points", None) or [(ref.x, ref.y, ref.z)]
     for x, y, z in pts:
         assert all(math.isfinite(u) for u in (x, y, z)), ref
@@ -143,14 +143,14 @@ def assert_sane(b: MavlinkBridge):
         assert math.isfinite(value) and spec.min <= value <= spec.max, (name, value)
     assert b.takeoff_alt is None or 0.05 <= b.takeoff_alt <= 20.0
     for item in b.mission:
-        if item["point"] is not None:
-            assert all(u is None or math.isfinite(u) for u in item["point"]), item
-        if item["raw"]["command"] == mavlink.MAV_CMD_NAV_LOITER_TIME:
-            assert 0 <= item["raw"]["param1"] <= 86400, item
-    assert 0 <= b.mission_current <= max(len(b.mission) - 1, 0)
+        assert item.problem() is None, item
+        assert all(u is None or math.isfinite(u) for u in (item.x, item.y, item.z)), item
+        assert 0 <= item.loiter <= 3600, item
+    assert 0 <= b.vehicle.mission_current <= max(len(b.mission) - 1, 0)
     for name, interval in b.intervals.items():
         assert math.isfinite(interval) and 0 <= interval <= 3600, (name, interval)
-    assert all(-1000 <= b.manual[k] <= 1000 for k in ("x", "y", "z", "r")), b.manual
+    assert all(-1000 <= b.vehicle.stick[k] <= 1000 for k in ("x", "y", "z", "r")), \
+        b.vehicle.stick
 
 
 def assert_answers(v: SteppedVehicle):
@@ -162,7 +162,7 @@ def assert_answers(v: SteppedVehicle):
 
 
 def test_every_handled_type_is_in_the_fuzz():
-    handlers = {n[len("_on_"):].upper() for n in dir(MavlinkBridge) if n.startswith("_on_")}
+    handlers = set(DISPATCH)
     assert handlers | {"HEARTBEAT", "REQUEST_DATA_STREAM"} == set(HANDLED)
 
 
@@ -428,14 +428,14 @@ def test_the_requests_of_the_cases_are_accepted_with_sane_values():
             assert acks(v.step(pack(msg)))[0].result == mavlink.MAV_RESULT_ACCEPTED, name
             v.step(pack(cmd(176, 1, 4, 3)))
         _prepare(v, OFFBOARD)
-        ref = v.bridge.reference.reference
+        ref = v.bridge.vehicle.trajectory
         v.step(pack(_setpoint()))
         v.step()
-        assert v.bridge.reference.reference is not ref, "a sane setpoint is flown"
-        ref = v.bridge.reference.reference
+        assert v.bridge.vehicle.trajectory is not ref, "a sane setpoint is flown"
+        ref = v.bridge.vehicle.trajectory
         v.step(pack(_setpoint_global(v)))
         v.step()
-        assert v.bridge.reference.reference is not ref, "a sane global setpoint is flown"
+        assert v.bridge.vehicle.trajectory is not ref, "a sane global setpoint is flown"
         v.step(pack(cmd(176, 1, 4, 3)))
         for build in (lambda: _item(v), lambda: _item(v, command=19, param1=2.0),
                       *[lambda fr=fr: _item_float(v, fr) for fr in FLOAT_ITEM_FRAMES]):
@@ -475,13 +475,12 @@ def test_a_failing_handler_is_contained_counted_logged_once_and_answered(caplog,
                                                                          monkeypatch):
     v = SteppedVehicle()
     try:
-        def broken(self, p, global_int):
+        def broken(bridge, p, global_int):
             raise RuntimeError("broken on purpose")
 
-        from quadcosim.mavlink_bridge import bridge as bridge_module
-        monkeypatch.setitem(bridge_module.COMMANDS, mavlink.MAV_CMD_GET_HOME_POSITION, broken)
-        monkeypatch.setattr(MavlinkBridge, "_on_mission_set_current",
-                            lambda self, link, msg: 1 / 0)
+        monkeypatch.setitem(command_protocol.COMMANDS, mavlink.MAV_CMD_GET_HOME_POSITION,
+                            broken)
+        monkeypatch.setitem(DISPATCH, "MISSION_SET_CURRENT", lambda b, link, msg: 1 / 0)
         caplog.set_level(logging.ERROR, logger="quadcosim.mavlink_bridge.bridge")
         for _ in range(3):
             sent = v.step(pack(cmd(410)))
@@ -492,8 +491,8 @@ def test_a_failing_handler_is_contained_counted_logged_once_and_answered(caplog,
         assert v.bridge.counters["failures"] == 6
         logged = sorted(r.getMessage().split("(")[0] for r in caplog.records
                         if "contained failure" in r.getMessage())
-        assert logged == ["contained failure in _on_command_long ",
-                          "contained failure in _on_mission_set_current "], logged
+        assert logged == ["contained failure in COMMAND_LONG ",
+                          "contained failure in MISSION_SET_CURRENT "], logged
         assert_answers(v)
     finally:
         v.close()
@@ -510,7 +509,7 @@ def test_only_the_latest_setpoint_of_a_point_is_flown_and_not_another_vehicles()
         other = _setpoint(x=0.9)
         other.target_system = 7
         v.step(pack(_setpoint(x=0.1)), pack(_setpoint(x=0.3)), pack(other))
-        ref = v.bridge.reference.reference
+        ref = v.bridge.vehicle.trajectory
         assert (ref.x, ref.y, ref.z) == pytest.approx((0.3, -0.1, 0.6)), ref
         assert v.bridge.counters["other_system"] == 1
     finally:

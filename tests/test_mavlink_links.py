@@ -62,7 +62,7 @@ def test_global_setpoint_in_offboard(tmp_path):
             0, 1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
             frames.degE7(b.home[0]), frames.degE7(b.home[1]), 0.5, 0, 0, 0, 0, 0, 0, 0, 0)
         time.sleep(0.5)
-        assert b.counters["setpoint_not_offboard"] >= 1
+        assert b.vehicle.counters["setpoint_not_offboard"] >= 1
         g.close()
     finally:
         v.stop()

@@ -149,7 +149,9 @@ def vehicle_address(gcs: GCS):
 
 
 def drain(gcs: GCS, limit=100_000) -> int:
-    """Read and drop what is waiting (stale replies to fuzzed requests)."""
+    """Read and drop what is waiting (stale replies to fuzzed requests), and what the
+    ground station kept for later waits."""
+    gcs.pending.clear()
     for n in range(limit):
         if gcs.conn.recv_match(blocking=False) is None:
             return n
@@ -253,7 +255,7 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
 
         assert gcs.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6).result == \
             mavlink.MAV_RESULT_ACCEPTED  # offboard, so that setpoints are looked at
-        ref = b.reference.reference
+        ref = b.vehicle.trajectory
         before = len(b.statustexts)
         for sp in [(math.nan, 0, -1), (0, math.inf, -1), (0, 0, math.nan), (0, 0, -math.inf)]:
             gcs.mav.send(setpoint_local(*sp))
@@ -267,7 +269,7 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
         assert len(echoes) == 4, "a rejected PARAM_SET is answered with the kept value"
         assert all(math.isfinite(m.param_value) for m in echoes)
         assert b.params.values == values
-        assert b.reference.reference is ref, "a non-finite setpoint must not be flown"
+        assert b.vehicle.trajectory is ref, "a non-finite setpoint must not be flown"
         texts = b.statustexts[before:]
         assert sum(s.startswith("setpoint rejected") and "not finite" in s
                    for s in texts) == 4, texts
@@ -296,13 +298,13 @@ def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
 
         # -- a takeoff to +inf is denied with a STATUSTEXT and changes nothing
         drain(gcs)
-        state = (b.mode, b.armed, b.takeoff_alt, b.landed, b.reference.reference)
+        state = (b.mode, b.armed, b.takeoff_alt, b.landed, b.vehicle.trajectory)
         hb0 = gcs.wait("HEARTBEAT", 2)
         gcs.mav.command_long_send(1, 1, takeoff, 0, 0, 0, 0, 0, 0, 0, math.inf)
         got = gather(gcs, ["COMMAND_ACK", "STATUSTEXT"], lambda ms: acks(ms, takeoff), 3)
         assert [m.result for m in acks(got, takeoff)] == [mavlink.MAV_RESULT_DENIED]
         assert any(m.get_type() == "STATUSTEXT" and "not finite" in m.text for m in got), got
-        assert (b.mode, b.armed, b.takeoff_alt, b.landed, b.reference.reference) == state
+        assert (b.mode, b.armed, b.takeoff_alt, b.landed, b.vehicle.trajectory) == state
         hb1 = gcs.wait("HEARTBEAT", 2)
         assert (hb1.base_mode, hb1.custom_mode) == (hb0.base_mode, hb0.custom_mode)
         counters = {k: b.counters[k] - c0.get(k, 0) for k in b.counters}

@@ -35,6 +35,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
+from quadcosim.mavlink_bridge import mission_protocol  # noqa: E402
+
 from vehicle import free_udp_port, served  # noqa: E402
 
 pytest.importorskip("MAVProxy")
@@ -280,6 +282,7 @@ def session(tmp_path_factory):
             steps["wp_ack"] = mp.expect(r"Got MISSION_ACK: TYPE_MISSION: \w+", 5, n)
             mp.until(lambda: len(b.mission) == len(WAYPOINTS), 2)
             rec["mission"] = list(b.mission)
+            rec["mission_raw"] = mission_protocol.stored(b)  # what a download sends
             n = mp.send("wp list")
             steps["wp_list"] = mp.expect(r"Requesting \d+ waypoints", 5, n)
             mp.until(lambda: len(mp.find(WP_LINE, n)) >= len(WAYPOINTS), 5)
@@ -397,13 +400,13 @@ def test_wp_load_is_accepted_and_stored(session):
     assert sorted(m.seq for m in items) == list(range(len(WAYPOINTS)))
     mission = session["mission"]
     assert len(mission) == len(WAYPOINTS)
-    for item, (lat, lon, alt) in zip(mission, WAYPOINTS, strict=True):
-        raw = item["raw"]
+    for item, raw, (lat, lon, alt) in zip(mission, session["mission_raw"], WAYPOINTS,
+                                          strict=True):
         assert raw["command"] == mavlink.MAV_CMD_NAV_WAYPOINT
         assert raw["frame"] == mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
         assert raw["x"] == round(lat * 1e7) and raw["y"] == round(lon * 1e7)
         assert raw["z"] == pytest.approx(alt, abs=1e-6)
-        assert item["point"][2] == pytest.approx(alt, abs=1e-6)  # home at 0 m AMSL
+        assert item.z == pytest.approx(alt, abs=1e-6)  # home at 0 m AMSL
     # and `wp list` reads them back
     lines = session["wp_list_lines"]
     assert len(lines) == len(WAYPOINTS), session["mavproxy_output"]

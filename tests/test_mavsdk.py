@@ -41,6 +41,8 @@ from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
     TelemetryAsync,
 )
 
+from quadcosim.cosim.vehicle import ItemKind  # noqa: E402
+
 from vehicle import served  # noqa: E402
 
 REALTIME = 2.0  # the vehicle runs twice as fast as the wall clock; MAVSDK copes
@@ -208,9 +210,11 @@ def latest(d, names=TELEMETRY, timeout=10.0):
 def test_telemetry_on_the_ground(drone, vehicle):
     d, b = drone, vehicle.bridge
     got = latest(d)
-    home = got.home
-    assert home.latitude_deg == pytest.approx(b.home[0], abs=1e-6)
-    assert home.longitude_deg == pytest.approx(b.home[1], abs=1e-6)
+    home = got.home  # where the vehicle starts (and arms), as PX4 sets it
+    hx, hy, _ = b.vehicle.home
+    hlat, hlon = global_from_local(b.home, hx, -hy)  # north = x, east = -y
+    assert home.latitude_deg == pytest.approx(hlat, abs=1e-7)
+    assert home.longitude_deg == pytest.approx(hlon, abs=1e-7)
     assert home.absolute_altitude_m == pytest.approx(b.home[2], abs=1e-3)
 
     pos = got.position
@@ -231,7 +235,7 @@ def test_telemetry_on_the_ground(drone, vehicle):
     assert 2 * math.degrees(math.atan2(q.z, q.w)) == pytest.approx(att.yaw_deg, abs=0.5)
 
     assert got.gps_info.fix_type == FixType.FIX_3D and got.gps_info.num_satellites >= 6
-    volt, remaining = b._battery()
+    volt, remaining = b.telemetry.battery()
     assert got.battery.voltage_v == pytest.approx(volt, abs=0.01)
     assert got.battery.remaining_percent == pytest.approx(remaining, abs=1.0)
 
@@ -330,7 +334,7 @@ def test_flight(drone, vehicle, loop):
     # the mission: uploaded, stored as sent, downloaded identical
     items = _mission_items(b.home)
     d.run(d.mission.upload_mission(MissionPlan(items)), timeout=15)
-    points = [it["point"] for it in b.mission if it["point"] is not None]
+    points = [(it.x, it.y, it.z) for it in b.mission if it.kind is not ItemKind.SPEED]
     assert len(points) == 3
     for (x, y, z), (n, e, up) in zip(points, LEGS, strict=True):
         assert (x, -y, z) == pytest.approx((n, e, up), abs=0.01)

@@ -149,7 +149,7 @@ class GCS:
 
 class RecordingLink:
     """Stands in for a bridge Link: what the vehicle sends is kept (as message objects),
-    frames are fed through the bridge's receiving path (``MavlinkBridge._frame``)."""
+    frames are fed through the bridge's receiving path (``links.Reception.frame``)."""
 
     url = "recording"
     tlog = None
@@ -200,35 +200,38 @@ class _Feed(Observer):
 
     def on_step(self, master, k, t):
         for f in self.gate.frames:
-            self.bridge._frame(self.link, bytes(f), ("127.0.0.1", 14550))
+            self.bridge.reception.frame(self.link, bytes(f), ("127.0.0.1", 14550))
 
 
 class _Done(Observer):
-    def __init__(self, gate):
-        self.gate = gate
+    def __init__(self, gate, bridge):
+        self.gate, self.bridge = gate, bridge
 
     def on_step(self, master, k, t):
-        self.gate.done.put(k)
+        if k:  # the end of the job taken at the point before
+            self.bridge.sync(t)  # what the bridge's on_step does first: snapshot, events
+            self.gate.done.put(k)
 
 
 class SteppedVehicle:
     """The served vehicle (hover.toml, on the ground, disarmed, as ``serve`` starts it)
     with no sockets: ``step(*frames)`` runs one communication point, the frames arriving
-    just before it, and returns what the vehicle sent meanwhile. The master runs unpaced
+    at its start (the bridge queues what is for the vehicle, which applies it at the next
+    point), and returns what the vehicle sent until the next point's exchange is over
+    (the answers to the frames). The master runs unpaced
     in a thread; each point waits for the next ``step``."""
 
     def __init__(self, scenario="hover"):
         s = load(SCENARIOS / f"{scenario}.toml")
         s = s.model_copy(update={"initial": s.initial.model_copy(
             update={"z": 0.0, "theta": 0.0, "phi": 0.0}), "script": []})
-        units, conns = s.build()
-        next(u for u in units if u.name == "controller").armed = False
+        units, conns = s.build(vehicle=True)
         self.bridge = MavlinkBridge([])
         self.link = RecordingLink()
         self.gate = _Gate()
         self.master = Master(units, conns, step=s.simulation.T,
-                             observers=[self.gate, _Feed(self.gate, self.bridge, self.link),
-                                        self.bridge, _Done(self.gate)])
+                             observers=[_Done(self.gate, self.bridge), self.gate,
+                                        _Feed(self.gate, self.bridge, self.link), self.bridge])
         self.result = None
         self.error = None
 
