@@ -17,6 +17,7 @@ C = mavlink
 ACCEPTED, DENIED, UNSUPPORTED = C.MAV_RESULT_ACCEPTED, C.MAV_RESULT_DENIED, \
     C.MAV_RESULT_UNSUPPORTED
 FORCE = 21196  # param2 of ARM_DISARM that arms or disarms anywhere
+UNSET_INT = 2**31 - 1  # COMMAND_INT's x, y "not set"
 
 
 def _arm(b, p, _gi):
@@ -48,6 +49,37 @@ def _reposition(b, p, global_int):
         lat, lon = lat / 1e7, lon / 1e7
     x, y, z = frames.paper_from_ned(*frames.ned_from_global(b.home, lat, lon, alt))
     return "goto", {"x": x, "y": y, "z": z}
+
+
+def _global(b, p, global_int) -> tuple:
+    """(x, y, z) in the paper's frame of params 5-7 (lat, lon, alt AMSL); each NaN (or, in
+    COMMAND_INT, INT32_MAX) keeps the vehicle's own (None)."""
+    lat, lon, alt = p[4], p[5], p[6]
+    if global_int:
+        lat = math.nan if lat == UNSET_INT else lat / 1e7
+        lon = math.nan if lon == UNSET_INT else lon / 1e7
+    n, e, d = frames.ned_from_global(b.home, 0.0 if math.isnan(lat) else lat,
+                                     0.0 if math.isnan(lon) else lon,
+                                     b.home[2] if math.isnan(alt) else alt)
+    x, y, z = frames.paper_from_ned(n, e, d)
+    return (None if math.isnan(lat) else x, None if math.isnan(lon) else y,
+            None if math.isnan(alt) else z)
+
+
+def _orbit(b, p, global_int):
+    """DO_ORBIT: param 1 radius (negative: counter-clockwise), 2 speed (NaN: default),
+    5-7 the centre (NaN: here)."""
+    x, y, z = _global(b, p, global_int)
+    return "orbit", {"x": x, "y": y, "z": z, "radius": abs(p[0]),
+                     "speed": None if math.isnan(p[1]) else abs(p[1]), "clockwise": p[0] > 0}
+
+
+def _set_home(b, p, global_int):
+    """DO_SET_HOME: param 1 = 1, here; else params 5, 6 (the altitude stays)."""
+    if p[0] >= 0.5:
+        return "set_home", {}
+    x, y, _ = _global(b, p, global_int)
+    return "set_home", {"x": x, "y": y}
 
 
 def _change_speed(b, p, _gi):
@@ -94,6 +126,8 @@ COMMANDS = {
     C.MAV_CMD_MISSION_START: _mission_start,
     C.MAV_CMD_DO_REPOSITION: _reposition,
     C.MAV_CMD_DO_CHANGE_SPEED: _change_speed,
+    C.MAV_CMD_DO_ORBIT: _orbit,
+    C.MAV_CMD_DO_SET_HOME: _set_home,
     C.MAV_CMD_SET_MESSAGE_INTERVAL: _message_interval,
     C.MAV_CMD_REQUEST_MESSAGE: _request_message,
     C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _capabilities,

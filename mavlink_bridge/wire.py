@@ -151,12 +151,23 @@ COMMAND_PARAMS = {
     C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: {},
     C.MAV_CMD_GET_HOME_POSITION: {},
     C.MAV_CMD_DO_CHANGE_SPEED: {1: Range(-2.0, 1000.0)},  # m/s; -1, 0: no change
+    C.MAV_CMD_DO_ORBIT: {0: Range(-100.0, 100.0), 1: Range(-5.0, 5.0, unset=True),
+                         4: Range(-90.0, 90.0, unset=True), 5: Range(-180.0, 180.0, unset=True),
+                         6: Range(-1000.0, 10000.0, unset=True)},
+    C.MAV_CMD_DO_SET_HOME: {0: Range(0, 1, integer=True), 4: Range(-90.0, 90.0, unset=True),
+                            5: Range(-180.0, 180.0, unset=True),
+                            6: Range(-1000.0, 10000.0, unset=True)},
 }
-GLOBAL_INT_PARAMS = {C.MAV_CMD_DO_REPOSITION: {4: LAT_E7, 5: LON_E7}}
+_LAT_E7_OR_UNSET = Range(-90e7, 2**31 - 1)  # INT32_MAX: not set (checked by the handler)
+_LON_E7_OR_UNSET = Range(-180e7, 2**31 - 1)
+GLOBAL_INT_PARAMS = {C.MAV_CMD_DO_REPOSITION: {4: LAT_E7, 5: LON_E7},
+                     C.MAV_CMD_DO_ORBIT: {4: _LAT_E7_OR_UNSET, 5: _LON_E7_OR_UNSET},
+                     C.MAV_CMD_DO_SET_HOME: {4: _LAT_E7_OR_UNSET, 5: _LON_E7_OR_UNSET}}
 GLOBAL_FRAMES = frozenset({C.MAV_FRAME_GLOBAL, C.MAV_FRAME_GLOBAL_RELATIVE_ALT,
                            C.MAV_FRAME_GLOBAL_INT, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
 #: Commands whose position is in the command's frame (COMMAND_INT)
-POSITION_COMMANDS = frozenset({C.MAV_CMD_DO_REPOSITION})
+POSITION_COMMANDS = frozenset({C.MAV_CMD_DO_REPOSITION, C.MAV_CMD_DO_ORBIT,
+                               C.MAV_CMD_DO_SET_HOME})
 
 #: Mission items the vehicle flies: their position (x, y in the message's unit) and z
 NAV_ITEMS = frozenset({C.MAV_CMD_NAV_WAYPOINT, C.MAV_CMD_NAV_TAKEOFF,

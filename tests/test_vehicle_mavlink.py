@@ -218,3 +218,78 @@ def test_a_served_mission_flies_as_it_runs_and_a_ground_station_sees_it(tmp_path
         hb = g.wait("HEARTBEAT", 3)  # sent after the landing: disarmed
         assert hb is not None and not hb.base_mode & C.MAV_MODE_FLAG_SAFETY_ARMED
         g.close()
+
+
+def test_orbit_and_set_home_become_the_vehicles_commands():
+    lat, lon, _ = frames.global_from_ned(BRIDGE.home, 0.5, -0.2, 0.0)
+    name, args = command(C.MAV_CMD_DO_ORBIT, 0.8, 0.3, 0, 0, lat, lon, 101.0)
+    assert name == "orbit" and (args["radius"], args["speed"], args["clockwise"]) == \
+        (0.8, 0.3, True)
+    assert (args["x"], args["y"], args["z"]) == pytest.approx((0.5, 0.2, 1.0), abs=1e-6)
+    # a negative radius turns counter-clockwise; NaN keeps the vehicle's own values
+    name, args = command(C.MAV_CMD_DO_ORBIT, -0.8, math.nan, 0, 0, math.nan, math.nan,
+                         math.nan)
+    assert args == {"x": None, "y": None, "z": None, "radius": 0.8, "speed": None,
+                    "clockwise": False}
+    name, args = command(C.MAV_CMD_DO_ORBIT, 1.0, 0.2, 0, 0, 2**31 - 1, 2**31 - 1,
+                         math.nan, global_int=True)  # COMMAND_INT: INT32_MAX is not set
+    assert (args["x"], args["y"]) == (None, None)
+    assert command(C.MAV_CMD_DO_SET_HOME, 1) == ("set_home", {})
+    name, args = command(C.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, lat, lon, 100.0)
+    assert (args["x"], args["y"]) == pytest.approx((0.5, 0.2), abs=1e-6)
+    # out of range is refused before (wire.refusal): a radius of 500 m, a latitude of 95
+    from quadcosim.mavlink_bridge import wire
+
+    assert wire.refusal(mavlink.MAVLink_command_long_message(
+        1, 1, C.MAV_CMD_DO_ORBIT, 0, 500.0, 0, 0, 0, 0, 0, 0)).field == "param1"
+    assert wire.refusal(mavlink.MAVLink_command_long_message(
+        1, 1, C.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, 95.0, 0, 0)).field == "param5"
+
+
+def test_orbit_set_home_and_return_over_mavlink_in_process():
+    """A stepped vehicle (no socket): armed and up, DO_ORBIT is ACKed once applied, the
+    heartbeat says PX4's orbit (3/1); DO_SET_HOME moves home; return (4/5) lands there."""
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def cmd(command, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return bytes(mavlink.MAVLink_command_long_message(1, 1, command, 0, *p).pack(gcs))
+
+    def cmd_int(command, lat, lon, alt, *p):  # a position: degE7, as QGC sends it
+        p = list(p) + [0.0] * (4 - len(p))
+        return bytes(mavlink.MAVLink_command_int_message(
+            1, 1, C.MAV_FRAME_GLOBAL, command, 0, 0, *p, frames.degE7(lat), frames.degE7(lon),
+            alt).pack(gcs))
+
+    def acks(sent, command):
+        return [m.result for m in sent if m.get_type() == "COMMAND_ACK"
+                and m.command == command]
+
+    v = SteppedVehicle()
+    try:
+        assert acks(v.step(cmd(400, 1)), 400) == [C.MAV_RESULT_ACCEPTED]
+        assert acks(v.step(cmd(22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)), 22) == \
+            [C.MAV_RESULT_ACCEPTED]
+        v.run_for(4.0)
+        home = v.bridge.home
+        lat, lon, _ = frames.global_from_ned(home, 0.6, 0.0, 0.0)
+        sent = v.step(cmd_int(C.MAV_CMD_DO_ORBIT, lat, lon, math.nan, 0.3, 0.2))
+        assert acks(sent, C.MAV_CMD_DO_ORBIT) == [C.MAV_RESULT_ACCEPTED]
+        assert v.bridge.mode == "orbit"
+        v.run_for(1.2)
+        assert v.bridge.telemetry.heartbeat().custom_mode == (3 << 16) | (1 << 24)
+        cx, cy, cz, r, w, _ = v.bridge.vehicle._orbit
+        assert (cx, cy, r, w) == pytest.approx((0.6, 0.0, 0.3, -0.2 / 0.3), abs=0.02)
+        lat, lon, _ = frames.global_from_ned(home, -0.3, 0.4, 0.0)
+        sent = v.step(cmd_int(C.MAV_CMD_DO_SET_HOME, lat, lon, home[2]))
+        assert acks(sent, C.MAV_CMD_DO_SET_HOME) == [C.MAV_RESULT_ACCEPTED]
+        assert v.bridge.vehicle.home[:2] == pytest.approx((-0.3, -0.4), abs=0.02)
+        assert acks(v.step(cmd(176, 1, 4, 5)), 176) == [C.MAV_RESULT_ACCEPTED]
+        v.run_for(25.0)
+        s = v.bridge.snapshot
+        assert not v.bridge.armed and s.z == 0.0
+        assert math.dist((s.x, s.y), (-0.3, -0.4)) < 0.05
+    finally:
+        v.close()
