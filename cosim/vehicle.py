@@ -682,9 +682,15 @@ class VehicleUnit:
         self._target = None
 
     def _leg(self, target: tuple[float, float, float], speed: float, psi: float) -> None:
-        """A straight leg from where the vehicle is to target at speed, then hold."""
+        """A straight leg from where the vehicle is to target at speed (its horizontal
+        part at most MPC_XY_VEL_MAX), then hold."""
         x, y, z = self.position
-        self._ref = Waypoints(((x, y, max(z, 0.0)), target), speed, self.t, psi)
+        start = (x, y, max(z, 0.0))
+        d, dh = math.dist(start, target), math.hypot(target[0] - x, target[1] - y)
+        vmax = self.params.values["MPC_XY_VEL_MAX"]
+        if dh > 0 and speed * dh / d > vmax:
+            speed = vmax * d / dh
+        self._ref = Waypoints((start, target), speed, self.t, psi)
         self._target = target
 
     def _set_mode(self, mode: FlightMode) -> None:

@@ -383,6 +383,20 @@ command = "rtl"
     assert math.hypot(d["x"][-1], d["y"][-1]) < 0.05  # home: where it armed
 
 
+def test_the_horizontal_speed_of_a_leg_is_at_most_MPC_XY_VEL_MAX(fmu_path):
+    f = fly(UP + "\n[params]\nQC_MIS_SPEED = 0.5\nMPC_XY_VEL_MAX = 0.2\n", fmu_path,
+            (4.0, "goto", {"x": 1.0, "y": 0.0, "z": 1.0}), stop_time=6.0)
+    k = f.k_of(4.0) + 3
+    d = f.d
+    assert math.hypot(d["x_ref"][k + 1] - d["x_ref"][k], d["y_ref"][k + 1] - d["y_ref"][k]) \
+        / T == pytest.approx(0.2, rel=1e-6)
+    # a vertical leg is not capped: QC_MIS_SPEED
+    f = fly(UP + "\n[params]\nQC_MIS_SPEED = 0.5\nMPC_XY_VEL_MAX = 0.2\n", fmu_path,
+            (4.0, "goto", {"x": 0.0, "y": 0.0, "z": 1.5}), stop_time=6.0)
+    k = f.k_of(4.0) + 3
+    assert (f.d["z_ref"][k + 1] - f.d["z_ref"][k]) / T == pytest.approx(0.5, rel=1e-6)
+
+
 def test_hold_stops_a_leg_where_the_vehicle_is(fmu_path):
     f = fly(UP, fmu_path, (4.0, "goto", {"x": 1.0, "y": 0.0, "z": 0.5}),
             (5.0, "hold", {}), stop_time=12.0)
