@@ -43,20 +43,20 @@ DPI = 100
 
 # (column, reference column or None for a zero reference, y label)
 _FIG4_ROWS: tuple[tuple[str, str | None, str], ...] = (
-    ("x", "x_ref", r"$x$ [m]"),
-    ("y", "y_ref", r"$y$ [m]"),
-    ("z", "z_ref", r"$z$ [m]"),
-    ("psi", "psi_ref", r"$\psi$ [rad]"),
-    ("theta", None, r"$\theta$ [rad]"),
-    ("phi", None, r"$\phi$ [rad]"),
+    ("x", "x_ref", "x [m]"),
+    ("y", "y_ref", "y [m]"),
+    ("z", "z_ref", "z [m]"),
+    ("psi", "psi_ref", "ψ [rad]"),
+    ("theta", None, "θ [rad]"),
+    ("phi", None, "φ [rad]"),
 )
 
 # (column, saturation key or None, y label, panel name)
 _FIG5_ROWS: tuple[tuple[str, str | None, str, str], ...] = (
-    ("u", None, r"$u$ [N]", "throttle"),
-    ("tau_psi", "psi", r"$\tilde{\tau}_\psi$ [rad/s$^2$]", "yaw"),
-    ("tau_theta", "theta", r"$\tilde{\tau}_\theta$ [rad/s$^2$]", "pitch"),
-    ("tau_phi", "phi", r"$\tilde{\tau}_\phi$ [rad/s$^2$]", "roll"),
+    ("u", None, "u [N]", "throttle"),
+    ("tau_psi", "psi", "τ\u0303ψ [rad/s²]", "yaw"),
+    ("tau_theta", "theta", "τ\u0303θ [rad/s²]", "pitch"),
+    ("tau_phi", "phi", "τ\u0303φ [rad/s²]", "roll"),
 )
 
 _FIG4_CAPTION = "Position and orientation (dotted: desired)"
@@ -128,39 +128,53 @@ def _check(results: Results, columns: list[str]) -> int:
 
 # --------------------------------------------------------------------------- drawing
 
+#: fixed layouts (fractions of the figure): no layout engine runs at save time, so a figure
+#: costs one draw; the margins fit the labels below (tick labels of up to 6 characters)
+_FIG4_LAYOUT = {"left": 0.13, "right": 0.97, "top": 0.94, "bottom": 0.09, "hspace": 0.12}
+_FIG5_LAYOUT = {"left": 0.13, "right": 0.97, "top": 0.92, "bottom": 0.11, "hspace": 0.28}
+_YLABEL_X = -0.11  # y labels aligned at this x (axes fraction) in every panel
+#: PNG compression: zlib level 1 writes a plot's flat colours at about the size of the
+#: default level 6, several times faster
+_PNG = {"compress_level": 1}
+
+#: fig. 5: a stripe per saturation level at the bottom of the pitch and roll panels,
+#: drawn over the intervals [t_k, t_k+1) in which that level is active (sat{i}_{axis} = 1)
+_SAT_STRIPE = 0.045  # height of a stripe (axes fraction)
+_SAT_COLORS = ("#b2182b", "#ef8a62", "#67a9cf", "#2166ac")
+
 
 def _agg_figure(size: tuple[float, float]) -> Figure:
-    """A figure on its own Agg canvas (no pyplot state)."""
+    """A figure on its own Agg canvas (no pyplot state, no layout engine)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+    fig = Figure(figsize=size, dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _new_figure(size: tuple[float, float], nrows: int):
+def _new_figure(size: tuple[float, float], nrows: int, layout: Mapping[str, float]):
+    from matplotlib.ticker import MaxNLocator
+
     fig = _agg_figure(size)
-    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False)[:, 0]
+    axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=layout)[:, 0]
     for ax in axes:
         ax.grid(True, linewidth=0.5, alpha=0.4)
-    axes[-1].set_xlabel(r"$t$ [s]")
+        ax.yaxis.set_major_locator(MaxNLocator(4))  # few ticks: each is five artists
+        ax.yaxis.set_label_coords(_YLABEL_X, 0.5)
+    axes[-1].xaxis.set_major_locator(MaxNLocator(8))
+    axes[-1].set_xlabel("t [s]")
     return fig, axes
 
 
-def _finish(fig, axes, t, n: int, title: str, legend: bool) -> None:
-    """Title, time range and (figure 4) the shared legend; "no data" for an empty run."""
+def _finish(fig, axes, t, n: int, title: str) -> None:
+    """Title and time range; "no data" for an empty run."""
     if n == 0:
         _no_data(fig, axes)
-        fig.suptitle(title + " - no data")
-    else:
-        if n > 1 and t[-1] > t[0]:
-            axes[0].set_xlim(t[0], t[-1])
-        fig.suptitle(title)
-        if legend:
-            handles, labels = axes[0].get_legend_handles_labels()
-            fig.legend(handles, labels, loc="outside lower center", ncol=2, frameon=False)
-    fig.align_ylabels(axes)
+        title += " - no data"
+    elif n > 1 and t[-1] > t[0]:
+        axes[0].set_xlim(t[0], t[-1])
+    fig.suptitle(title, y=0.985)
 
 
 def _no_data(fig, axes) -> None:
@@ -184,7 +198,7 @@ def build_figure4(results: Results, title: str | None = None) -> Figure:
     """
     columns = ["time"] + [c for c, _, _ in _FIG4_ROWS] + [r for _, r, _ in _FIG4_ROWS if r]
     n = _check(results, columns)
-    fig, axes = _new_figure(FIG4_SIZE, len(_FIG4_ROWS))
+    fig, axes = _new_figure(FIG4_SIZE, len(_FIG4_ROWS), _FIG4_LAYOUT)
     t = np.asarray(results["time"], dtype=float)
     marker = "." if n == 1 else None
     for ax, (col, ref, label) in zip(axes, _FIG4_ROWS, strict=True):
@@ -198,7 +212,11 @@ def build_figure4(results: Results, title: str | None = None) -> Figure:
                 marker=marker, label="measured", gid=f"{col}:measured")
         ax.plot(t, ref_data, ":", color="C3", linewidth=1.5, marker=marker,
                 label="reference", gid=f"{col}:reference")
-    _finish(fig, axes, t, n, _title(title, _FIG4_CAPTION), legend=True)
+    _finish(fig, axes, t, n, _title(title, _FIG4_CAPTION))
+    if n:
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=2, frameon=False,
+                   bbox_to_anchor=(0.5, 0.0))
     return fig
 
 
@@ -218,6 +236,21 @@ def _saturation_levels(saturation: Mapping[str, float] | None) -> dict[str, floa
     return levels
 
 
+def active_intervals(t: np.ndarray, active: np.ndarray) -> list[tuple[float, float]]:
+    """(start, width) of each maximal run of samples with ``active`` set (> 0.5), each
+    sample k standing for [t_k, t_k+1) (the last one for one median step)."""
+    t = np.asarray(t, dtype=float)
+    on = np.asarray(active, dtype=float) > 0.5
+    if t.size == 0 or not on.any():
+        return []
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    edges = np.append(t, t[-1] + dt)
+    d = np.diff(np.concatenate(([0], on.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return [(float(edges[s]), float(edges[e] - edges[s])) for s, e in
+            zip(starts, ends, strict=True)]
+
+
 def build_figure5(results: Results, title: str | None = None,
                   saturation: Mapping[str, float] | None = None) -> Figure:
     """The paper's figure 5 as a matplotlib Figure (on an Agg canvas), not saved.
@@ -225,18 +258,23 @@ def build_figure5(results: Results, title: str | None = None,
     Four stacked axes sharing the time axis: throttle u [N] and the yaw, pitch and roll
     inputs tau~_psi, tau~_theta, tau~_phi [rad/s^2] of (16), each a solid line labelled
     "input".  ``saturation``, e.g. ``{"theta": M_theta1, "phi": M_phi1}``, draws the bound
-    +-M of that input as thin dashed lines labelled "saturation".
+    +-M of that input as thin dashed lines labelled "saturation".  Where ``results`` has
+    the columns ``sat1_theta`` ... ``sat4_phi`` (1 while that level of (61), (66) is
+    active), the pitch and roll panels show, as a stripe per level along their bottom, the
+    intervals in which each level is active.
     """
     levels = _saturation_levels(saturation)
     columns = ["time"] + [c for c, _, _, _ in _FIG5_ROWS]
     n = _check(results, columns)
-    fig, axes = _new_figure(FIG5_SIZE, len(_FIG5_ROWS))
+    fig, axes = _new_figure(FIG5_SIZE, len(_FIG5_ROWS), _FIG5_LAYOUT)
     t = np.asarray(results["time"], dtype=float)
     marker = "." if n == 1 else None
+    legend: dict[str, object] = {}
     for ax, (col, key, label, name) in zip(axes, _FIG5_ROWS, strict=True):
         ax.set_label(col)
         ax.set_ylabel(label)
-        ax.set_title(name, loc="left", fontsize="medium")
+        # an explicit y: no search for the axes' extent at draw time
+        ax.set_title(name, loc="left", fontsize="medium", y=1.0, pad=3)
         if n == 0:
             continue
         ax.plot(t, np.asarray(results[col], dtype=float), "-", color="C0", linewidth=1.2,
@@ -244,18 +282,32 @@ def build_figure5(results: Results, title: str | None = None,
         if key in levels:
             m = levels[key]
             for sign in (1.0, -1.0):
-                ax.axhline(sign * m, linestyle="--", linewidth=0.8, color="0.35",
-                           label=f"saturation $\\pm M_1$ = $\\pm${m:g}" if sign > 0 else None,
-                           gid=f"{col}:saturation")
-            ax.legend(loc="upper right", fontsize="small", frameon=False)
-    _finish(fig, axes, t, n, _title(title, _FIG5_CAPTION), legend=False)
+                (ln,) = ax.plot((0, 1), (sign * m, sign * m), "--", linewidth=0.8,
+                                color="0.35", transform=ax.get_yaxis_transform(),
+                                gid=f"{col}:saturation")
+            legend.setdefault("saturation ±M1", ln)
+        for i in range(1, 5):
+            flags = results.get(f"sat{i}_{key}") if key in ("theta", "phi") else None
+            if flags is None or len(flags) != n:
+                continue
+            spans = active_intervals(t, flags)
+            if not spans:
+                continue
+            bars = ax.broken_barh(spans, ((i - 1) * _SAT_STRIPE, 0.8 * _SAT_STRIPE),
+                                  transform=ax.get_xaxis_transform(),
+                                  facecolors=_SAT_COLORS[i - 1], gid=f"{col}:sat{i}")
+            legend.setdefault(f"level {i} active", bars)
+    _finish(fig, axes, t, n, _title(title, _FIG5_CAPTION))
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="lower center", frameon=False,
+                   ncol=len(legend), fontsize="small", bbox_to_anchor=(0.5, 0.0))
     return fig
 
 
 def _save(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI, format="png")
+    fig.savefig(path, dpi=DPI, format="png", pil_kwargs=_PNG)
     return path
 
 
@@ -275,12 +327,16 @@ def figure5(results: Results, path: str | Path, title: str | None = None,
 
 
 def write_figures(results_csv: str | Path, out_dir: str | Path, title: str | None = None,
-                  saturation: Mapping[str, float] | None = None) -> list[Path]:
+                  saturation: Mapping[str, float] | None = None,
+                  results: Results | None = None) -> list[Path]:
     """Read ``results_csv`` and write ``out_dir/fig4.png`` and ``out_dir/fig5.png``.
 
-    Returns the two paths.  ``out_dir`` is created if needed.
+    ``results``, if given, are the columns of ``results_csv`` already in memory (a run's
+    recorder holds them): the file is then not read again.  Returns the two paths.
+    ``out_dir`` is created if needed.
     """
-    results = read_results(results_csv)
+    if results is None:
+        results = read_results(results_csv)
     out_dir = Path(out_dir)
     paths = [out_dir / "fig4.png", out_dir / "fig5.png"]
     figure4(results, paths[0], title)
@@ -299,8 +355,13 @@ def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Pa
     n = max(len(by_axis), 1)
     ncols = min(n, 3)
     nrows = math.ceil(n / ncols)
-    fig = _agg_figure((4.0 * ncols, 3.0 * nrows + 0.6))
-    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    w, h = 4.0 * ncols, 3.0 * nrows + 0.6
+    # fixed margins in inches: 0.65 left, 0.2 right, 0.55 top (title), 0.8 under each row
+    # (rotated tick labels and the axis label)
+    fig = _agg_figure((w, h))
+    axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw={
+        "left": 0.65 / w, "right": 1 - 0.2 / w, "top": 1 - 0.55 / h, "bottom": 0.8 / h,
+        "wspace": 0.3, "hspace": 0.8 / (3.0 - 0.8 + 0.55 / nrows)}).ravel()
     for ax, (key, bins) in zip(axes, by_axis.items(), strict=False):
         rates = [np.nan if b["success_rate"] is None else 100 * b["success_rate"]
                  for b in bins]
@@ -328,7 +389,7 @@ def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Pa
     paths = [_save(fig, out_dir / "success.png")]
 
     fig = _agg_figure((6.0, 4.0))
-    ax = fig.subplots()
+    ax = fig.subplots(gridspec_kw={"left": 0.11, "right": 0.97, "top": 0.88, "bottom": 0.13})
     settle = [r["settle_time"] for r in rows if r["settle_time"] is not None]
     if settle:
         ax.hist(settle, bins=min(30, max(5, len(settle) // 5)), color="tab:blue")

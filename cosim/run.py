@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
@@ -31,26 +34,56 @@ COLUMNS = {
 }
 
 
+def format_rows(table: np.ndarray) -> str:
+    """CSV lines of a float table, each value as ``repr`` of its Python float (the
+    shortest text that reads back to the same double: no quoting, nothing lost), in one
+    pass over the whole block."""
+    if not len(table):
+        return ""
+    text = repr(table.tolist())  # [[a, b, ...], [c, d, ...]]: repr of each float
+    return text[2:-2].replace("], [", "\n").replace(", ", ",") + "\n"
+
+
 class Recorder(Observer):
-    """Writes results.csv row by row as the run goes (flushed every ``flush_every`` rows
-    and at the end, whatever the end), and keeps the columns for the summary."""
+    """Writes results.csv as the run goes and keeps the columns for the summary.
+
+    Each communication point costs a copy of the output lists of the recorded units;
+    every ``flush_every`` rows the rows gathered are turned into one float64 block
+    (columns picked with numpy), written to the file as CSV text in one piece and flushed
+    (and at the end, whatever the end). ``keep=False`` keeps nothing once written (a long
+    live session's memory stays flat). The values are the units' floats: a row of
+    results.csv reads back to exactly what the units output at that point.
+    """
+
+    #: rows gathered before a block is made when nothing asks for an earlier flush
+    BLOCK = 512
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
                  flush_every: int = 1, keep: bool = True):
         self.path = path
         self.keep = keep  # False: the file only (a long live session's memory stays flat)
         self.columns = columns
-        self.flush_every = flush_every
-        self.data: dict[str, list[float]] = {"time": [], **{c: [] for c in columns}}
+        self.flush_every = max(1, int(flush_every))
         self._file = None
-        self._ports = None
+        self._units: list = []  # the recorded units, in first-use order
+        self._picks: list[tuple[int, np.ndarray]] = []  # (unit position, output indices)
+        self._rows: list[tuple] = []  # (t, outputs of unit 0, outputs of unit 1, ...)
+        self._blocks: list[np.ndarray] = []  # kept blocks, n x (1 + len(columns))
+        self._lists: dict[str, list[float]] | None = None
 
     def on_start(self, master: Master) -> None:
-        self._ports = []
-        for ref in self.columns.values():
+        units, picks = [], {}
+        for j, ref in enumerate(self.columns.values()):
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
-            self._ports.append((unit, unit.OUTPUTS.index(var)))
+            if unit not in units:
+                units.append(unit)
+            picks.setdefault(units.index(unit), []).append((j + 1, unit.OUTPUTS.index(var)))
+        self._units = units
+        self._picks = [(u, np.array([c for c, _ in p]), np.array([i for _, i in p]))
+                       for u, p in picks.items()]
+        self._rows, self._blocks, self._lists = [], [], None
+        self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
@@ -58,24 +91,52 @@ class Recorder(Observer):
             self._file.flush()
 
     def on_step(self, master: Master, k: int, t: float) -> None:
-        row = [u.outputs[i] for u, i in self._ports]
+        rows = self._rows
+        rows.append((t, *[u.outputs[:] for u in self._units]))
+        if len(rows) >= self._every:
+            self._flush()
+
+    def _flush(self) -> None:
+        """The gathered rows as one block: to the file (flushed), and kept if asked."""
+        rows = self._rows
+        if not rows:
+            return
+        self._rows = []
+        block = np.empty((len(rows), 1 + len(self.columns)))
+        block[:, 0] = [r[0] for r in rows]
+        for u, cols, idx in self._picks:
+            block[:, cols] = np.array([r[u + 1] for r in rows], dtype=float)[:, idx]
+        if self._file is not None:
+            self._file.write(format_rows(block))
+            self._file.flush()
         if self.keep:
-            self.data["time"].append(t)
-            for name, v in zip(self.columns, row, strict=True):
-                self.data[name].append(v)
-        f = self._file
-        if f is not None:
-            # numbers only (repr round-trips floats exactly): no quoting needed
-            f.write(repr(t) + "," + ",".join(map(repr, row)) + "\n")
-            if k % self.flush_every == 0:
-                f.flush()
+            self._blocks.append(block)
+            self._lists = None
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded columns (``time`` first) as float64 arrays (empty with keep=False)."""
+        self._flush()
+        n = 1 + len(self.columns)
+        table = np.concatenate(self._blocks) if self._blocks else np.empty((0, n))
+        return {name: table[:, j] for j, name in enumerate(("time", *self.columns))}
+
+    @property
+    def data(self) -> dict[str, list[float]]:
+        """The recorded columns as lists of floats."""
+        if self._lists is None or self._rows:
+            self._lists = {k: v.tolist() for k, v in self.arrays.items()}
+        return self._lists
 
     def on_stop(self, master: Master, result: RunResult) -> None:
-        if self._file is not None:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            self._file = None
+        try:
+            self._flush()
+        finally:
+            if self._file is not None:
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                self._file = None
 
 
 class Progress(Observer):
@@ -108,52 +169,57 @@ class Progress(Observer):
 
 def _last_violation(times, ok) -> float | None:
     """First time from which ok holds to the end (None if it fails at the end)."""
-    if not times or not ok[-1]:
+    ok = np.asarray(ok, dtype=bool)
+    if not len(times) or not ok[-1]:
         return None
-    t = times[0]
-    for ti, good in zip(times, ok, strict=True):
-        if not good:
-            t = None
-        elif t is None:
-            t = ti
-    return t
+    bad = np.flatnonzero(~ok)
+    return float(times[bad[-1] + 1 if bad.size else 0])
+
+
+def _max(a) -> float | None:
+    return float(np.max(a)) if len(a) else None
 
 
 def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResult) -> dict:
-    """Settle time, final error, peaks, time in saturation, the proof's phases."""
-    t = data["time"]
+    """Settle time, final error, peaks, time in saturation, the proof's phases.
+
+    ``data``: the recorded columns (lists or arrays). Computed with numpy over whole
+    columns; the distances with ``math.dist`` and the yaw error with ``math.remainder``,
+    mapped over the columns, so that every figure is the float that a row-by-row
+    evaluation gives."""
+    d = {k: np.asarray(v, dtype=float) for k, v in data.items()}
+    t = d["time"]
     T = float(scenario.simulation.T)
     exp = scenario.expect
     tol = exp.tolerance if exp else 0.02
     psi_tol = exp.psi_tolerance if exp else 0.01
     n = len(t)
-    err = [math.dist((data["x"][i], data["y"][i], data["z"][i]),
-                     (data["x_ref"][i], data["y_ref"][i], data["z_ref"][i])) for i in range(n)]
-    herr = [math.dist((data["x"][i], data["y"][i]), (data["x_ref"][i], data["y_ref"][i]))
-            for i in range(n)]
-    psi_err = [abs(math.remainder(data["psi"][i] - data["psi_ref"][i], 2 * math.pi))
-               for i in range(n)]
+    x, y, z, xr, yr, zr = (d[k].tolist() for k in ("x", "y", "z", "x_ref", "y_ref", "z_ref"))
+    pos, ref = zip(x, y, z, strict=True), zip(xr, yr, zr, strict=True)
+    err = np.fromiter(map(math.dist, pos, ref), float, n)
+    hpos, href = zip(x, y, strict=True), zip(xr, yr, strict=True)
+    herr = np.fromiter(map(math.dist, hpos, href), float, n)
+    psi_err = np.abs(np.fromiter(map(math.remainder, (d["psi"] - d["psi_ref"]).tolist(),
+                                     itertools.repeat(2 * math.pi, n)), float, n))
     z_tol = exp.z_tolerance if exp else None
     if z_tol is None:
-        settled = [err[i] <= tol and psi_err[i] <= psi_tol for i in range(n)]
+        settled = (err <= tol) & (psi_err <= psi_tol)
     else:  # horizontal within tol, altitude within its own band
-        settled = [herr[i] <= tol and abs(data["z"][i] - data["z_ref"][i]) <= z_tol
-                   and psi_err[i] <= psi_tol for i in range(n)]
+        settled = (herr <= tol) & (np.abs(d["z"] - d["z_ref"]) <= z_tol) & (psi_err <= psi_tol)
     c = scenario.controller
 
     def peak(name):
-        return max((abs(v) for v in data[name]), default=None)
+        return _max(np.abs(d[name]))
 
     phases = {}
     for a, M in (("theta", c.gains().M_theta), ("phi", c.gains().M_phi)):
         phases[a] = {
-            "T1": _last_violation(t, [abs(v) <= M[1] for v in data[f"{a}_dot"]]),
-            "T2": _last_violation(t, [abs(v) <= M[2] for v in data[f"nu1_{a}"]]),
-            "T3": _last_violation(t, [abs(v) <= M[3] for v in data[f"nu2_{a}"]]),
+            "T1": _last_violation(t, np.abs(d[f"{a}_dot"]) <= M[1]),
+            "T2": _last_violation(t, np.abs(d[f"nu1_{a}"]) <= M[2]),
+            "T3": _last_violation(t, np.abs(d[f"nu2_{a}"]) <= M[3]),
             "M": list(M),
         }
     after = exp.tracking_after if exp else 0.0
-    tracking = [herr[i] for i in range(n) if t[i] >= after]
     return {
         "scenario": scenario.name,
         "status": result.status,
@@ -163,15 +229,16 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
         "step": T,
         "settle_time": _last_violation(t, settled),
         "settle_tolerance": {"position": tol, "psi": psi_tol, "z": z_tol},
-        "final_error": err[-1] if n else None,
-        "final_psi_error": psi_err[-1] if n else None,
-        "max_tracking_error": max(tracking, default=None),
+        "final_error": float(err[-1]) if n else None,
+        "final_psi_error": float(psi_err[-1]) if n else None,
+        "max_tracking_error": _max(herr[t >= after]),
         "tracking_after": after,
         "peak": {"theta": peak("theta"), "phi": peak("phi"), "psi": peak("psi"),
                  "tau_theta": peak("tau_theta"), "tau_phi": peak("tau_phi"),
                  "tau_psi": peak("tau_psi"), "u": peak("u"),
-                 "min_z": min(data["z"], default=None), "max_z": max(data["z"], default=None)},
-        "saturation_time": {f"{a}{i}": T * sum(data[f"sat{i}_{a}"])
+                 "min_z": float(np.min(d["z"])) if n else None, "max_z": _max(d["z"])},
+        # a sum of 0/1 values: exact, whatever the order of the additions
+        "saturation_time": {f"{a}{i}": T * float(np.sum(d[f"sat{i}_{a}"]))
                             for a in ("theta", "phi") for i in range(1, 5)},
         "proof_phases": phases,
         "wall_time": result.wall_time,
@@ -206,7 +273,8 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         obs.append(Progress(n, float(T), enabled=progress))
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
-    summary = summarize(recorder.data, scenario, result)
+    arrays = recorder.arrays
+    summary = summarize(arrays, scenario, result)
     files = []
     if out is not None:
         files.append(out / "results.csv")
@@ -218,5 +286,6 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
             c = scenario.controller
             files += write_figures(out / "results.csv", out,
                                    title=f"{scenario.name}: {result.status}",
-                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1})
+                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1},
+                                   results=arrays)
     return RunOutput(result, summary, recorder.data, files)

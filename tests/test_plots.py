@@ -120,7 +120,7 @@ def test_figure4_lines_are_the_csv_columns(csv_path, data, tmp_path):
     (z_line,) = line(fig, "z", "z:measured")
     np.testing.assert_array_equal(z_line.get_ydata(), data["z"])
     # shared time axis, labelled once at the bottom; units in the y labels
-    assert fig.axes[-1].get_xlabel() == "$t$ [s]"
+    assert fig.axes[-1].get_xlabel() == "t [s]"
     assert all(a.get_shared_x_axes().joined(a, fig.axes[0]) for a in fig.axes)
     assert [a.get_ylabel().split()[-1] for a in fig.axes] == ["[m]"] * 3 + ["[rad]"] * 3
     labels = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
@@ -141,8 +141,8 @@ def test_figure5_lines_and_saturation(data, tmp_path):
     for col in ["u", "tau_psi"]:
         (ax,) = [a for a in fig.axes if a.get_label() == col]
         assert not [ln for ln in ax.get_lines() if ln.get_gid() == f"{col}:saturation"]
-    assert fig.axes[0].get_ylabel() == "$u$ [N]"
-    assert all("[rad/s$^2$]" in a.get_ylabel() for a in fig.axes[1:])
+    assert fig.axes[0].get_ylabel() == "u [N]"
+    assert all(a.get_ylabel().endswith("[rad/s²]") for a in fig.axes[1:])
     # without saturation: no dashed lines at all
     fig = plots.build_figure5(data)
     assert all(ln.get_linestyle() == "-" for a in fig.axes for ln in a.get_lines())
@@ -210,3 +210,78 @@ def test_bad_input(tmp_path, data):
         plots.build_figure5(data, saturation={"pitch": 2.0})
     with pytest.raises(ValueError, match="> 0"):
         plots.build_figure5(data, saturation={"theta": -1.0})
+
+
+def _with_saturation_flags(data):
+    """data plus sat{i}_theta / sat{i}_phi columns active on known time intervals."""
+    t = data["time"]
+    d = dict(data)
+    windows = {("theta", 1): [(0.5, 1.0)], ("theta", 3): [(0.0, 0.3), (2.0, 2.5)],
+               ("phi", 4): [(1.2, 3.1)]}  # the last runs to the end of the data
+    for a in ("theta", "phi"):
+        for i in range(1, 5):
+            flags = np.zeros_like(t)
+            for lo, hi in windows.get((a, i), []):
+                flags[(t >= lo) & (t < hi)] = 1.0
+            d[f"sat{i}_{a}"] = flags
+    return d, windows
+
+
+def test_figure5_shades_the_intervals_of_each_active_saturation_level(data):
+    d, windows = _with_saturation_flags(data)
+    t = d["time"]
+    fig = plots.build_figure5(d, saturation={"theta": 2.0, "phi": 2.0})
+    for col, a in (("tau_theta", "theta"), ("tau_phi", "phi")):
+        (ax,) = [x for x in fig.axes if x.get_label() == col]
+        for i in range(1, 5):
+            found = [c for c in ax.collections if c.get_gid() == f"{col}:sat{i}"]
+            expected = []
+            for lo, hi in windows.get((a, i), []):
+                # the samples in [lo, hi), each standing for [t_k, t_k + T)
+                inside = t[(t >= lo) & (t < hi)]
+                expected.append((inside[0], inside[-1] + T))
+            if not expected:
+                assert not found, (col, i)
+                continue
+            (bars,) = found
+            spans = sorted((p.vertices[:, 0].min(), p.vertices[:, 0].max())
+                           for p in bars.get_paths())
+            np.testing.assert_allclose(spans, expected, atol=1e-12)
+    labels = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+    assert labels == ["saturation ±M1", "level 1 active", "level 3 active",
+                      "level 4 active"]
+    # the u and yaw panels have no levels; without the columns nothing is shaded
+    assert not [c for x in fig.axes[:2] for c in x.collections]
+    assert not [c for x in plots.build_figure5(data).axes for c in x.collections]
+
+
+@pytest.mark.parametrize("which", ["fig4", "fig5"])
+def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, which):
+    d, _ = _with_saturation_flags(data)
+    d["u"] = d["u"] * 1000.0  # long tick labels: 6 characters
+    fig = (plots.build_figure4(d, title="a long title: hover") if which == "fig4"
+           else plots.build_figure5(d, title="a long title: hover", saturation={"phi": 2.0}))
+    fig.canvas.draw()
+    r = fig.canvas.get_renderer()
+    box = fig.bbox
+    texts = [fig._suptitle, *(t for leg in fig.legends for t in leg.get_texts())]
+    for ax in fig.axes:
+        texts += [ax.yaxis.label, ax.xaxis.label, ax.title, ax._left_title]
+        for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+            texts += [tick.label1 for tick in axis.get_major_ticks()  # the drawn ones
+                      if min(lo, hi) <= tick.get_loc() <= max(lo, hi)]
+    for text in texts:
+        if not text.get_text() or not text.get_visible():
+            continue
+        e = text.get_window_extent(r)
+        assert box.x0 <= e.x0 and e.x1 <= box.x1 and box.y0 <= e.y0 and e.y1 <= box.y1, \
+            text.get_text()
+    # y labels clear of the tick labels, and aligned
+    xs = {round(ax.yaxis.label.get_window_extent(r).x1, 6) for ax in fig.axes}
+    assert len(xs) == 1
+    for ax in fig.axes:
+        ticks = [t.get_window_extent(r).x0 for t in ax.get_yticklabels() if t.get_text()]
+        assert ax.yaxis.label.get_window_extent(r).x1 < min(ticks)
+    # stacked panels do not overlap one another
+    for upper, lower in zip(fig.axes, fig.axes[1:], strict=False):
+        assert lower.get_window_extent(r).y1 < upper.get_window_extent(r).y0

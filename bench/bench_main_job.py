@@ -1,0 +1,140 @@
+#!/usr/bin/env python
+"""The README's main job end to end against the scipy script a user would write instead.
+
+Each figure is the wall time of a whole process (imports, start-up, writing the files),
+run in turn with the others in every repeat so that the machine's drifts are shared;
+the table gives the median and the lowest of the repeats, and the ratios of the medians:
+
+1. end to end: ``quadcosim run scenarios/hover.toml`` (20 s simulated, results.csv,
+   summary.json, fig4.png, fig5.png) against ``python bench/hover_scipy.py`` (the ideal
+   loop of (18)-(23) under the same sampled law with ``solve_ivp``, no figures, its
+   trajectory to a CSV);
+2. per simulated second: ``quadcosim run --no-figures`` against the script, both over
+   ``--long`` simulated seconds; the marginal cost (long run - 20 s run) / (long - 20)
+   leaves the start-up out, the plain cost (long run / long) keeps it in;
+3. the fixed cost of ``quadcosim run``: one communication step, no figures (imports,
+   scenario, FMU instantiation, files).
+
+    python bench/bench_main_job.py [--repeat 5] [--long 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+SCENARIO = ROOT / "scenarios" / "hover.toml"
+SHORT = 20.0  # [s] the scenario's own stop time
+
+
+def _quadcosim() -> list[str]:
+    exe = Path(sys.executable).with_name("quadcosim")
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "quadcosim.cli"]
+
+
+def _time(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stdout}{p.stderr}")
+    return wall
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=5, help="repeats (default 5)")
+    ap.add_argument("--long", type=float, default=300.0,
+                    help="simulated seconds of the per-simulated-second runs (default 300)")
+    args = ap.parse_args(argv)
+    if args.repeat < 1 or not args.long > SHORT:
+        ap.error(f"--repeat must be >= 1 and --long > {SHORT:g}")
+
+    q = _quadcosim()
+    script = [sys.executable, str(HERE / "hover_scipy.py")]
+    with tempfile.TemporaryDirectory(prefix="bench_main_job-") as tmp:
+        out = Path(tmp)
+        cmds = {
+            "main": q + ["run", str(SCENARIO), "--no-progress", "--out", str(out / "main")],
+            "base": script + ["--out", str(out / "base.csv")],
+            "run_short": q + ["run", str(SCENARIO), "--no-progress", "--no-figures",
+                              "--out", str(out / "short")],
+            "run_long": q + ["run", str(SCENARIO), "--no-progress", "--no-figures",
+                             "--stop-time", f"{args.long:g}", "--out", str(out / "long")],
+            "base_long": script + ["--stop-time", f"{args.long:g}",
+                                   "--out", str(out / "base_long.csv")],
+            "run_one": q + ["run", str(SCENARIO), "--no-progress", "--no-figures",
+                            "--stop-time", "0.0714285714285714", "--out", str(out / "one")],
+        }
+        for cmd in cmds.values():  # warm-up: caches, the FMU build, .pyc files
+            _time(cmd)
+        w: dict[str, list[float]] = {k: [] for k in cmds}
+        for _ in range(args.repeat):
+            for key, cmd in cmds.items():
+                w[key].append(_time(cmd))
+        files = sorted(p.name for p in (out / "main").iterdir())
+
+    med = {k: statistics.median(v) for k, v in w.items()}
+    low = {k: min(v) for k, v in w.items()}
+    span = args.long - SHORT
+    # per simulated second, marginal, from the medians and per repeat
+    per = {"run": (med["run_long"] - med["run_short"]) / span,
+           "base": (med["base_long"] - med["base"]) / span}
+    print("quadcosim's main job against the scipy script (whole processes, wall time)")
+    print(f"{args.repeat} repeats, interleaved, after one warm-up; Python "
+          f"{platform.python_version()}, {platform.machine()}, {os.cpu_count()} CPUs")
+    print(f"main job's files: {', '.join(files)}")
+    print()
+    head = f"{'':<58} {'median s':>9} {'lowest s':>9}"
+    print(head)
+    print("-" * len(head))
+    rows = (("main", "quadcosim run hover.toml (figures), end to end"),
+            ("base", "scipy script, 20 s, end to end"),
+            ("run_short", "quadcosim run --no-figures, 20 s"),
+            ("run_long", f"quadcosim run --no-figures, {args.long:g} s"),
+            ("base_long", f"scipy script, {args.long:g} s"),
+            ("run_one", "quadcosim run --no-figures, one step (fixed cost)"))
+    for key, what in rows:
+        print(f"{what:<58} {med[key]:>9.3f} {low[key]:>9.3f}")
+    print()
+    head = f"{'per simulated second':<58} {'ms':>9}"
+    print(head)
+    print("-" * len(head))
+    print(f"{'quadcosim run --no-figures, marginal':<58} {per['run'] * 1e3:>9.3f}")
+    print(f"{'scipy script, marginal':<58} {per['base'] * 1e3:>9.3f}")
+    print(f"{'quadcosim run --no-figures, whole long run / long':<58} "
+          f"{med['run_long'] / args.long * 1e3:>9.3f}")
+    print(f"{'scipy script, whole long run / long':<58} "
+          f"{med['base_long'] / args.long * 1e3:>9.3f}")
+    print()
+    e2e = med["main"] / med["base"]
+    speed = per["base"] / per["run"]
+    speed_plain = med["base_long"] / med["run_long"]
+    head = f"{'ratios (of the medians)':<58} {'ratio':>9}"
+    print(head)
+    print("-" * len(head))
+    print(f"{'main job end to end / scipy script end to end':<58} {e2e:>9.2f}"
+          f"   (at most 1, target 0.5)")
+    print(f"{'per simulated second, scipy / quadcosim (marginal)':<58} {speed:>9.2f}"
+          f"   (at least 5, target 10)")
+    print(f"{'per simulated second, scipy / quadcosim (whole long runs)':<58} "
+          f"{speed_plain:>9.2f}")
+    spread = [(bl - b) / (rl - rs) for bl, b, rl, rs in
+              zip(w["base_long"], w["base"], w["run_long"], w["run_short"], strict=True)]
+    print(f"{'  same marginal ratio, per repeat: lowest .. highest':<58} "
+          f"{min(spread):>9.2f} .. {max(spread):.2f}")
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""The recorder and the summary (quadcosim.cosim.run): results.csv byte for byte as a
+row-by-row writer gives it, flushed as the run goes, flat memory without keeping; the
+summary equal to a row-by-row evaluation of its definitions."""
+
+from __future__ import annotations
+
+import math
+import tracemalloc
+from pathlib import Path
+
+import pytest
+
+from quadcosim.cosim.master import Master, Observer
+from quadcosim.cosim.run import COLUMNS, Recorder, summarize
+from quadcosim.cosim.scenario import load
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+class RowWriter(Observer):
+    """A second writer of results.csv: one line per communication point, formatted as it
+    comes (``repr`` of each value, as Python's csv module would write the floats)."""
+
+    def __init__(self, path: Path, columns=COLUMNS):
+        self.path, self.columns = path, columns
+
+    def on_start(self, master):
+        self.refs = [master.by_name[r.partition(".")[0]] for r in self.columns.values()]
+        self.idx = [u.OUTPUTS.index(r.partition(".")[2])
+                    for u, r in zip(self.refs, self.columns.values(), strict=True)]
+        self.f = open(self.path, "w", newline="")  # noqa: SIM115
+        self.f.write(",".join(["time", *self.columns]) + "\r\n")
+        self.rows = []
+
+    def on_step(self, master, k, t):
+        row = [t] + [u.outputs[i] for u, i in zip(self.refs, self.idx, strict=True)]
+        self.rows.append(row)
+        self.f.write(",".join(repr(v) for v in row) + "\n")
+
+    def on_stop(self, master, result):
+        self.f.close()
+
+
+def _run(name, tmp_path, *overrides, stop_time=None, flush_every=50):
+    s = load(SCENARIOS / f"{name}.toml", list(overrides), stop_time=stop_time)
+    units, conns = s.build()
+    rec = Recorder(tmp_path / "results.csv", flush_every=flush_every)
+    ref = RowWriter(tmp_path / "rows.csv")
+    master = Master(units, conns, step=s.simulation.T, observers=[rec, ref])
+    result = master.run(s.simulation.n_steps, script=s.script_runner(s.simulation.T))
+    return s, rec, ref, result
+
+
+CASES = [("hover", ()), ("gust", ()), ("noisy-sensor", ()), ("tracking", ()),
+         ("hover", ("initial.x=3", "initial.y=-4", "initial.z=1", "initial.theta=0.3"))]
+
+
+@pytest.mark.parametrize(("name", "overrides"), CASES)
+def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, overrides):
+    _, rec, ref, result = _run(name, tmp_path, *overrides)
+    assert result.status == "completed"
+    new, old = (tmp_path / "results.csv").read_bytes(), (tmp_path / "rows.csv").read_bytes()
+    assert new.count(b"\n") == result.steps + 2  # header + points 0..n
+    assert new == old
+    # and the recorder's columns are the values the units gave
+    cols = ["time", *COLUMNS]
+    assert rec.data == {c: [r[j] for r in ref.rows] for j, c in enumerate(cols)}
+
+
+@pytest.mark.parametrize("flush_every", [1, 7, 50, 5000])
+def test_the_file_does_not_depend_on_how_often_it_is_flushed(tmp_path, flush_every):
+    _run("gust", tmp_path, stop_time=8.0, flush_every=flush_every)
+    assert (tmp_path / "results.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
+
+
+class FileWatcher(Observer):
+    """Counts the complete lines on disk at each communication point."""
+
+    def __init__(self, path):
+        self.path, self.seen = path, []
+
+    def on_step(self, master, k, t):
+        self.seen.append((k, self.path.read_bytes().count(b"\n")))
+
+
+@pytest.mark.parametrize("flush_every", [1, 14])
+def test_a_live_file_is_flushed_as_the_run_goes(tmp_path, flush_every):
+    s = load(SCENARIOS / "hover.toml", stop_time=3.0)
+    units, conns = s.build()
+    path = tmp_path / "results.csv"
+    rec = Recorder(path, flush_every=flush_every, keep=False)
+    watch = FileWatcher(path)
+    Master(units, conns, step=s.simulation.T, observers=[rec, watch]).run(s.simulation.n_steps)
+    for k, lines in watch.seen:  # header + the points flushed so far, at most flush_every behind
+        assert k + 2 - flush_every <= lines <= k + 2, (k, lines)
+    assert path.read_bytes().count(b"\n") == s.simulation.n_steps + 2
+
+
+class Counter:
+    """A stepped unit with a few outputs that change at every step."""
+
+    name, feedthrough = "counter", False
+    INPUTS = ()
+    OUTPUTS = ("a", "b", "c", "d")
+
+    def __init__(self):
+        self.inputs, self.outputs = [], [0.0, 0.0, 0.0, 0.0]
+
+    def setup(self, t0):
+        pass
+
+    def do_step(self, k, t, h):
+        self.outputs[:] = (k * 0.1, math.sin(k), -k / 3, 1.0 / (k + 1))
+
+    def terminate(self):
+        pass
+
+
+def _peak_memory(tmp_path, n, keep):
+    rec = Recorder(tmp_path / f"c{n}{keep}.csv",
+                   columns={c: f"counter.{c}" for c in Counter.OUTPUTS} | {
+                       f"{c}{i}": f"counter.{c}" for c in Counter.OUTPUTS for i in range(12)},
+                   flush_every=14, keep=keep)
+    master = Master([Counter()], [], step=0.01, observers=[rec])
+    tracemalloc.start()
+    try:
+        master.run(n)
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_without_keep_memory_stays_flat(tmp_path):
+    """keep=False: the peak does not grow with the length of the run (10 x the points:
+    within 64 kB); keep=True holds the table (52 doubles a point)."""
+    short = _peak_memory(tmp_path, 4_000, keep=False)
+    long = _peak_memory(tmp_path, 40_000, keep=False)
+    assert long - short < 64_000, (short, long)
+    kept = _peak_memory(tmp_path, 40_000, keep=True)
+    assert kept > 40_000 * 52 * 8
+
+
+def _summarize_by_rows(data, scenario, result):
+    """summarize's definitions evaluated point by point (plain Python over lists)."""
+    t = data["time"]
+    exp = scenario.expect
+    tol = exp.tolerance if exp else 0.02
+    psi_tol = exp.psi_tolerance if exp else 0.01
+    z_tol = exp.z_tolerance if exp else None
+    n = len(t)
+
+    def last_violation(ok):
+        if not t or not ok[-1]:
+            return None
+        start = t[0]
+        for ti, good in zip(t, ok, strict=True):
+            if not good:
+                start = None
+            elif start is None:
+                start = ti
+        return start
+
+    err = [math.dist((data["x"][i], data["y"][i], data["z"][i]),
+                     (data["x_ref"][i], data["y_ref"][i], data["z_ref"][i])) for i in range(n)]
+    herr = [math.dist((data["x"][i], data["y"][i]), (data["x_ref"][i], data["y_ref"][i]))
+            for i in range(n)]
+    psi_err = [abs(math.remainder(data["psi"][i] - data["psi_ref"][i], 2 * math.pi))
+               for i in range(n)]
+    if z_tol is None:
+        settled = [err[i] <= tol and psi_err[i] <= psi_tol for i in range(n)]
+    else:
+        settled = [herr[i] <= tol and abs(data["z"][i] - data["z_ref"][i]) <= z_tol
+                   and psi_err[i] <= psi_tol for i in range(n)]
+    g = scenario.controller.gains()
+    after = exp.tracking_after if exp else 0.0
+    T = float(scenario.simulation.T)
+
+    def peak(name):
+        return max((abs(v) for v in data[name]), default=None)
+
+    return {
+        "settle_time": last_violation(settled),
+        "final_error": err[-1] if n else None,
+        "final_psi_error": psi_err[-1] if n else None,
+        "max_tracking_error": max((herr[i] for i in range(n) if t[i] >= after), default=None),
+        "peak": {k: peak(k) for k in ("theta", "phi", "psi", "tau_theta", "tau_phi",
+                                      "tau_psi", "u")}
+        | {"min_z": min(data["z"], default=None), "max_z": max(data["z"], default=None)},
+        "saturation_time": {f"{a}{i}": T * sum(data[f"sat{i}_{a}"])
+                            for a in ("theta", "phi") for i in range(1, 5)},
+        "proof_phases": {a: {"T1": last_violation([abs(v) <= M[1] for v in data[f"{a}_dot"]]),
+                             "T2": last_violation([abs(v) <= M[2] for v in data[f"nu1_{a}"]]),
+                             "T3": last_violation([abs(v) <= M[3] for v in data[f"nu2_{a}"]]),
+                             "M": list(M)}
+                         for a, M in (("theta", g.M_theta), ("phi", g.M_phi))},
+    }
+
+
+@pytest.mark.parametrize(("name", "overrides"), CASES)
+def test_summary_equals_a_point_by_point_evaluation(tmp_path, name, overrides):
+    s, rec, _, result = _run(name, tmp_path, *overrides)
+    got = summarize(rec.arrays, s, result)
+    want = _summarize_by_rows(rec.data, s, result)
+    for key, value in want.items():
+        assert got[key] == value, key
+    assert got == summarize(rec.data, s, result)  # lists or arrays alike
+    if overrides:  # the far start saturates: the sums are exercised
+        assert any(v for v in got["saturation_time"].values())
+    # every number a plain float (summary.json)
+    assert all(type(v) is float for v in got["peak"].values())
+
+
+def test_summary_of_no_points(tmp_path):
+    s = load(SCENARIOS / "hover.toml")
+    units, conns = s.build()
+    rec = Recorder(None)
+    master = Master(units, conns, step=s.simulation.T, observers=[rec])
+    rec.on_start(master)
+    result = type("R", (), {"status": "failed", "reason": "", "steps": 0, "t_end": 0.0,
+                            "wall_time": 0.0, "realtime_factor": 0.0, "deadline_misses": 0})
+    got = summarize(rec.arrays, s, result)
+    assert got["settle_time"] is None and got["final_error"] is None
+    assert got["peak"]["u"] is None and got["peak"]["min_z"] is None
+    assert got["max_tracking_error"] is None
