@@ -231,8 +231,12 @@ def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[lis
     f_lo, f_hi = k * model.w_min**2, k * model.w_max**2
     u = min(max(u, 4 * f_lo), 4 * f_hi)
     flag = 0
-    f = _thrusts(u, M, k, l, c, 1.0, 1.0)
-    if not _fits(f, f_lo, f_hi):
+    # _thrusts(u, M, k, l, c, 1.0, 1.0) and _fits written out (the same operations: the
+    # common case, every step)
+    a, bb, r, p = 0.5 * (u + M[2] / c), 0.5 * (u - M[2] / c), M[0] / l, M[1] / l
+    f = (0.5 * (a + r), 0.5 * (bb - p), 0.5 * (a - r), 0.5 * (bb + p))
+    lo, hi = f_lo - 1e-12, f_hi + 1e-12
+    if not (lo <= f[0] <= hi and lo <= f[1] <= hi and lo <= f[2] <= hi and lo <= f[3] <= hi):
         if _fits(_thrusts(u, M, k, l, c, 1.0, 0.0), f_lo, f_hi):
             flag = 1
             f = _largest_share(lambda sy: _thrusts(u, M, k, l, c, 1.0, sy), f_lo, f_hi)
@@ -240,7 +244,9 @@ def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[lis
             flag = 2
             f = _largest_share(lambda sr: _thrusts(u, M, k, l, c, sr, 0.0), f_lo, f_hi)
     sq = math.sqrt
-    w = [sq(min(max(x, f_lo), f_hi) / k) for x in f]
+    f0, f1, f2, f3 = f
+    w = [sq(min(max(f0, f_lo), f_hi) / k), sq(min(max(f1, f_lo), f_hi) / k),
+         sq(min(max(f2, f_lo), f_hi) / k), sq(min(max(f3, f_lo), f_hi) / k)]
     return w, flag
 
 

@@ -63,6 +63,22 @@ class Observer:
     def on_stop(self, master: Master, result: RunResult) -> None: ...
 
 
+def _slices(incoming: list[tuple[object, int, object, int]]) -> list[tuple]:
+    """A unit's incoming connections (src unit, output index, dst unit, input index) as
+    the fewest slice copies (src, s0, s1, dst, d0, d1): runs of consecutive outputs of one
+    unit going to consecutive inputs, as the wiring of pose, references and motor
+    commands is (five copies instead of 26 in the closed loop); the values moved are the
+    same."""
+    out: list[list] = []
+    for su, si, du, di in sorted(incoming, key=lambda c: c[3]):
+        last = out[-1] if out else None
+        if last and last[0] is su and last[2] == si and last[5] == di:
+            last[2], last[5] = si + 1, di + 1
+        else:
+            out.append([su, si, si + 1, du, di, di + 1])
+    return [tuple(c) for c in out]
+
+
 @dataclass
 class Master:
     """Fixed-step Jacobi master.
@@ -154,10 +170,11 @@ class Master:
         self.feedthrough_order = order
         self.stepped = [u for u in self.units if not getattr(u, "feedthrough", False)]
         self._incoming = incoming
+        self._copies = {name: _slices(c) for name, c in incoming.items()}
 
     def _transfer(self, unit) -> None:
-        for su, si, du, di in self._incoming[unit.name]:
-            du.inputs[di] = su.outputs[si]
+        for su, s0, s1, du, d0, d1 in self._copies[unit.name]:
+            du.inputs[d0:d1] = su.outputs[s0:s1]
 
     def time_of(self, k: int) -> float:
         """t_k = t0 + k T, from the integer k (no accumulated float step); for a Fraction

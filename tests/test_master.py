@@ -113,3 +113,57 @@ def test_commands_apply_at_the_next_communication_point():
     m = Master(units, conns, step=s.simulation.T, observers=[Probe()])
     m.run(10)
     assert applied == [6]
+
+
+class _Source:
+    name, feedthrough = "src", False
+    INPUTS = ()
+    OUTPUTS = tuple(f"o{i}" for i in range(8))
+
+    def __init__(self):
+        self.inputs, self.outputs = [], [float(10 + i) for i in range(8)]
+
+    def setup(self, t0):
+        pass
+
+    def do_step(self, k, t, h):
+        self.outputs[:] = [float(100 * (k + 1) + i) for i in range(8)]
+
+    def terminate(self):
+        pass
+
+
+class _Sink(_Source):
+    name = "dst"
+    INPUTS = tuple(f"i{i}" for i in range(8))
+
+    def __init__(self):
+        super().__init__()
+        self.inputs, self.outputs = [0.0] * 8, []
+
+    def do_step(self, k, t, h):
+        pass
+
+
+def test_every_connection_moves_its_own_value():
+    """Connections in any order, runs and gaps and crossings: at each point every input
+    holds the value of the output it is connected to, the others are left alone."""
+    pairs = [(0, 0), (1, 1), (2, 2), (5, 3), (4, 4), (6, 6), (7, 7), (3, 5)]
+    conns = [(f"src.o{s}", f"dst.i{d}") for s, d in reversed(pairs) if d != 6]
+    src, dst = _Source(), _Sink()
+    dst.inputs[6] = -1.0
+    seen = []
+
+    class Check(Observer):
+        def on_step(self, master, k, t):
+            seen.append(list(dst.inputs))
+
+    Master([src, dst], conns, step=0.1, observers=[Check()]).run(3)
+    for k, inputs in enumerate(seen):
+        outs = [float(10 + i) for i in range(8)] if k == 0 else \
+            [float(100 * k + i) for i in range(8)]
+        want = [-1.0] * 8
+        for s, d in pairs:
+            if d != 6:
+                want[d] = outs[s]
+        assert inputs == want, k
