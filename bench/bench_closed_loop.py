@@ -13,16 +13,18 @@ Measured, each repeat interleaved with the others, best and median over the repe
    as a marginal cost: (wall time of a 2N-step run - wall time of an N-step run) / N, so
    that the setup does not count (best: from the best run of each length; median: from
    the medians); and of the bare fmpy loop of bench_fmu_step.py (set 4 inputs, doStep,
-   get 12 outputs through :class:`quadcosim.fmu.plant.Plant`, after warm-up). Target:
-   the co-simulation adds at most the plant's own stepping, i.e. closed / bare <= 2
-   (verdict on the ratio of the bests). Garbage collection is off during these runs, as
-   in bench_fmu_step.py. The machine's other load shows most in the difference of two
-   runs: compare the best and the median, and the breakdown's sum (section 4).
+   get 12 outputs through :class:`quadcosim.fmu.plant.Plant`, after warm-up); and the
+   closed loop again with the recorder writing results.csv as ``run_scenario`` sets it
+   up, timed up to the file's last line. Target: a closed-loop step with the recorder at
+   most 1.3 x the bare loop's (verdict on the ratio of the medians). Garbage collection
+   is off during these runs, as in bench_fmu_step.py. The machine's other load shows
+   most in the difference of two runs: compare the best and the median, and the
+   breakdown's sum (section 4).
 3. the one-off setup: ``PlantUnit.setup`` (FMU instantiation and initialization, as a run
    does it), two of its parts, and the scenario's load + build.
 4. where a closed-loop step goes: a copy of ``Master.run``'s loop with
-   ``time.perf_counter_ns`` around each call (``PlantUnit.do_step`` spelled out as its
-   three calls), averaged over N steps in hover, after the lift-off.
+   ``time.perf_counter_ns`` around each call, averaged over N steps in hover, after the
+   lift-off.
 
     python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
 """
@@ -100,19 +102,28 @@ def _check(result, master: Master, what: str) -> None:
 
 # ---- 2. closed loop against the bare FMU loop ----------------------------------------------
 
-def closed_loop_wall(scenario: Scenario, n: int) -> float:
-    """Wall time [s] of Master.run(n) on a fresh system (setup included)."""
+def _recorder(out_dir: Path) -> Recorder:
+    """The recorder as run_scenario sets it up for a run as fast as possible."""
+    return Recorder(out_dir / "results.csv", flush_every=50, background=True)
+
+
+def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None) -> float:
+    """Wall time [s] of Master.run(n) on a fresh system (setup included); with out_dir,
+    with the recorder writing results.csv there, up to the file's last line."""
     T = scenario.simulation.T
     units, connections = scenario.build()
-    master = Master(units, connections, step=T)
+    master = Master(units, connections, step=T,
+                    observers=[_recorder(out_dir)] if out_dir else [])
     script = scenario.script_runner(T)
     gc.disable()
     try:
+        t0 = time.perf_counter()
         result = master.run(n, script=script)
+        wall = time.perf_counter() - t0
     finally:
         gc.enable()
     _check(result, master, f"closed loop, {n} steps")
-    return result.wall_time
+    return wall if out_dir else result.wall_time
 
 
 # ---- 3. setup ------------------------------------------------------------------------------
@@ -149,9 +160,7 @@ def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
 PARTS = (
     ("time_of", "Master.time_of(k) (Fraction k T -> float)"),
     ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} transfers)"),
-    ("plant_set", "plant: Plant.set_vr, {n_in} inputs"),
-    ("plant_step", "plant: Plant.step_to (fmi2DoStep)"),
-    ("plant_get", "plant: Plant.get_vr, {n_out} outputs"),
+    ("plant", "PlantUnit.do_step: set {n_in} inputs, fmi2DoStep, get {n_out} outputs"),
     ("controller", "ControllerUnit.do_step"),
     ("check", "check_finite, plant + controller"),
     ("recorder", "Recorder.on_step, writing results.csv"),
@@ -181,9 +190,7 @@ def breakdown(scenario: Scenario, n: int,
     """ns per step of each part of the closed loop, over n steps from HOVER_AFTER on.
 
     A copy of Master.run's loop (no script, no queued commands; as observer a Recorder
-    writing to out_dir as run_scenario sets it up, or with out_dir None an empty call),
-    with PlantUnit.do_step written out as its three calls (without its try/except, which
-    costs nothing when nothing is raised).
+    writing to out_dir as run_scenario sets it up, or with out_dir None an empty call).
     """
     T = scenario.simulation.T
     units, connections = scenario.build()
@@ -191,7 +198,7 @@ def breakdown(scenario: Scenario, n: int,
     plant, controller = master.by_name["plant"], master.by_name["controller"]
     if master.stepped != [plant, controller] or scenario.script_runner(T) is not None:
         raise RuntimeError("the breakdown's copy of the loop no longer matches the system")
-    recorder = Recorder(out_dir / "results.csv", flush_every=50) if out_dir else None
+    recorder = _recorder(out_dir) if out_dir else None
     observe = recorder.on_step if recorder else _no_observer
     info = {"n_ft": len(master.feedthrough_order), "n_c": len(master.connections),
             "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS)}
@@ -203,7 +210,6 @@ def breakdown(scenario: Scenario, n: int,
         u.setup(master.t0)
     if recorder:
         recorder.on_start(master)
-    pl, in_vrs, out_vrs = plant.plant, plant._in_vrs, plant._out_vrs
     gc.disable()
     try:
         for k in range(n_warm + n):
@@ -215,11 +221,7 @@ def breakdown(scenario: Scenario, n: int,
             c = ns()
             observe(master, k, t)
             d = ns()
-            pl.set_vr(in_vrs, plant.inputs)  # PlantUnit.do_step(k, t, h) ...
-            e = ns()
-            pl.step_to(t + h)
-            f = ns()
-            plant.outputs[:] = pl.get_vr(out_vrs)  # ... up to here
+            plant.do_step(k, t, h)
             g = ns()
             check_finite(plant, t)
             i = ns()
@@ -231,9 +233,7 @@ def breakdown(scenario: Scenario, n: int,
                 acc["time_of"] += b - a
                 acc["exchange"] += c - b
                 acc["recorder"] += d - c
-                acc["plant_set"] += e - d
-                acc["plant_step"] += f - e
-                acc["plant_get"] += g - f
+                acc["plant"] += g - d
                 acc["check"] += (i - g) + (m - j)
                 acc["controller"] += j - i
     finally:
@@ -275,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.steps
 
     r: dict[str, list] = {key: [] for key in
-                          ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "bare", "setup",
+                          ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "w2n_rec", "wn_rec",
+                           "bare", "setup",
                            "parts", "parts_rec")}
     with tempfile.TemporaryDirectory(prefix="bench_closed_loop-") as tmp:
         tmp = Path(tmp)
@@ -284,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
             r["bare"].append(fmu_step.fmpy_loop(fmu, cmds, io=True))
             r["w2n"].append(closed_loop_wall(scenario, 2 * n))
             r["wn"].append(closed_loop_wall(scenario, n))
+            r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}"))
+            r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}"))
             parts, info = breakdown(scenario, n, None)
             r["parts"].append(parts)
             r["parts_rec"].append(breakdown(scenario, n, tmp / f"breakdown-{i}")[0])
@@ -320,9 +323,13 @@ def main(argv: list[str] | None = None) -> int:
     # disturbed; the best of the per-repeat differences would favour a disturbed N run
     cb = (min(r["w2n"]) - min(r["wn"])) / n
     cm = (statistics.median(r["w2n"]) - statistics.median(r["wn"])) / n
+    rb = (min(r["w2n_rec"]) - min(r["wn_rec"])) / n
+    rm = (statistics.median(r["w2n_rec"]) - statistics.median(r["wn_rec"])) / n
     bb, bm = _bm(r["bare"])
     print(f"{'closed loop, marginal (run(2N) - run(N)) / N':<62} {cb * 1e6:>9.2f} "
           f"{cm * 1e6:>9.2f}")
+    print(f"{'  same, with the recorder writing results.csv':<62} {rb * 1e6:>9.2f} "
+          f"{rm * 1e6:>9.2f}")
     print(f"{'bare fmpy loop: set 4 inputs + doStep + get 12 outputs':<62} {bb * 1e6:>9.2f} "
           f"{bm * 1e6:>9.2f}")
     print(f"{'co-simulation overhead, closed - bare':<62} {(cb - bb) * 1e6:>9.2f} "
@@ -333,9 +340,11 @@ def main(argv: list[str] | None = None) -> int:
     ratio = cb / bb
     print(f"{'ratio closed / bare: of the bests':<62} {ratio:>9.2f}")
     print(f"{'ratio closed / bare: of the medians':<62} {cm / bm:>9.2f}")
-    verdict = "PASS" if ratio <= 2.0 else "FAIL"
-    print(f"target: the co-simulation adds at most the plant's own stepping, ratio <= 2 "
-          f"(of the bests): {verdict}")
+    print(f"{'ratio closed with the recorder / bare: of the bests':<62} {rb / bb:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare: of the medians':<62} {rm / bm:>9.2f}")
+    verdict = "PASS" if rm / bm <= 1.3 else "FAIL"
+    print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
+          f"(of the medians): {verdict}")
 
     # 3
     print()
@@ -367,16 +376,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{what.format(**info):<62} {b / 1e3:>9.2f} {med[key] / 1e3:>9.2f} "
               f"{100 * med[key] / total:>5.0f}%")
     print("-" * len(head))
-    plant_parts = ("plant_set", "plant_step", "plant_get")
-    sums = [("plant do_step (set + step + get)", plant_parts),
-            ("exchange + master + checks", ("time_of", "exchange", "check")),
+    sums = [("exchange + master + checks", ("time_of", "exchange", "check")),
             ("sum: closed loop without recorder", NO_RECORDER)]
     for what, keys in sums:
         b = min(sum(p[k] for k in keys) for p in r["parts"])
         m = sum(med[k] for k in keys)
         print(f"{what:<62} {b / 1e3:>9.2f} {m / 1e3:>9.2f} {100 * m / total:>5.0f}%")
-    print(f"{'  timer overhead in the sum: 8 perf_counter_ns intervals, estimated':<62} "
-          f"{8 * timer_ns / 1e3:>9.2f}")
+    print(f"{'  timer overhead in the sum: 6 perf_counter_ns intervals, estimated':<62} "
+          f"{6 * timer_ns / 1e3:>9.2f}")
     print(f"{'  uninstrumented marginal (section 2)':<62} {cb * 1e6:>9.2f} {cm * 1e6:>9.2f}")
     print()
     print("The same loop with the recorder writing results.csv (as run_scenario does):")

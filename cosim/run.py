@@ -7,12 +7,15 @@ import itertools
 import json
 import math
 import os
+import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from . import csvblocks
+from .csvblocks import rows_text
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
 
@@ -35,13 +38,8 @@ COLUMNS = {
 
 
 def format_rows(table: np.ndarray) -> str:
-    """CSV lines of a float table, each value as ``repr`` of its Python float (the
-    shortest text that reads back to the same double: no quoting, nothing lost), in one
-    pass over the whole block."""
-    if not len(table):
-        return ""
-    text = repr(table.tolist())  # [[a, b, ...], [c, d, ...]]: repr of each float
-    return text[2:-2].replace("], [", "\n").replace(", ", ",") + "\n"
+    """CSV lines of a float table (see :func:`quadcosim.cosim.csvblocks.rows_text`)."""
+    return rows_text(table.tolist())
 
 
 class Recorder(Observer):
@@ -53,18 +51,28 @@ class Recorder(Observer):
     (and at the end, whatever the end). ``keep=False`` keeps nothing once written (a long
     live session's memory stays flat). The values are the units' floats: a row of
     results.csv reads back to exactly what the units output at that point.
+
+    ``background=True`` (a run as fast as possible) hands the blocks to a helper process
+    that turns them into text and appends them, on another processor: the text of the
+    floats, which costs about as much as a step of the plant, leaves the loop. The file
+    is the same; ``on_stop`` returns when it is complete. The helper runs in a session of
+    its own (Ctrl-C at the terminal does not reach it) and, if the recording process dies,
+    still writes every block it received. Without ``background`` (paced, live sessions),
+    each block is on disk when ``on_step`` returns.
     """
 
     #: rows gathered before a block is made when nothing asks for an earlier flush
     BLOCK = 512
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
-                 flush_every: int = 1, keep: bool = True):
+                 flush_every: int = 1, keep: bool = True, background: bool = False):
         self.path = path
         self.keep = keep  # False: the file only (a long live session's memory stays flat)
         self.columns = columns
         self.flush_every = max(1, int(flush_every))
+        self.background = background
         self._file = None
+        self._writer: subprocess.Popen | None = None
         self._units: list = []  # the recorded units, in first-use order
         self._picks: list[tuple[int, np.ndarray]] = []  # (unit position, output indices)
         self._rows: list[tuple] = []  # (t, outputs of unit 0, outputs of unit 1, ...)
@@ -89,6 +97,20 @@ class Recorder(Observer):
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
             csv.writer(self._file).writerow(["time", *self.columns])
             self._file.flush()
+            if self.background:
+                self._start_writer()
+
+    def _start_writer(self) -> None:
+        try:
+            self._writer = subprocess.Popen(
+                [sys.executable, "-I", csvblocks.__file__, str(self.path),
+                 str(1 + len(self.columns))],
+                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                start_new_session=True)
+        except OSError:  # no helper: the text is made here
+            return
+        self._file.close()
+        self._file = None
 
     def on_step(self, master: Master, k: int, t: float) -> None:
         rows = self._rows
@@ -106,12 +128,31 @@ class Recorder(Observer):
         block[:, 0] = [r[0] for r in rows]
         for u, cols, idx in self._picks:
             block[:, cols] = np.array([r[u + 1] for r in rows], dtype=float)[:, idx]
-        if self._file is not None:
+        if self._writer is not None:
+            data = block.tobytes()
+            try:
+                self._writer.stdin.write(len(data).to_bytes(8, "little") + data)
+                self._writer.stdin.flush()
+            except OSError:
+                self._end_writer()  # raises with the helper's message
+        elif self._file is not None:
             self._file.write(format_rows(block))
             self._file.flush()
         if self.keep:
             self._blocks.append(block)
             self._lists = None
+
+    def _end_writer(self) -> None:
+        """Close the helper's input and wait until it has written everything."""
+        w, self._writer = self._writer, None
+        try:
+            w.stdin.close()
+        except OSError:
+            pass
+        err = w.stderr.read().decode("utf-8", "replace").strip()
+        if w.wait() != 0:
+            raise OSError(f"{self.path}: writing failed: "
+                          f"{err.splitlines()[-1] if err else f'exit {w.returncode}'}")
 
     @property
     def arrays(self) -> dict[str, np.ndarray]:
@@ -132,6 +173,8 @@ class Recorder(Observer):
         try:
             self._flush()
         finally:
+            if self._writer is not None:
+                self._end_writer()
             if self._file is not None:
                 self._file.flush()
                 os.fsync(self._file.fileno())
@@ -266,7 +309,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     recorder = Recorder(out / "results.csv" if out else None,
-                        flush_every=1 if realtime else 50)
+                        flush_every=1 if realtime else 50, background=not realtime)
     obs: list[Observer] = [recorder, *(observers or [])]
     n = scenario.simulation.n_steps
     if progress is not False:

@@ -41,10 +41,10 @@ class RowWriter(Observer):
         self.f.close()
 
 
-def _run(name, tmp_path, *overrides, stop_time=None, flush_every=50):
+def _run(name, tmp_path, *overrides, stop_time=None, flush_every=50, background=False):
     s = load(SCENARIOS / f"{name}.toml", list(overrides), stop_time=stop_time)
     units, conns = s.build()
-    rec = Recorder(tmp_path / "results.csv", flush_every=flush_every)
+    rec = Recorder(tmp_path / "results.csv", flush_every=flush_every, background=background)
     ref = RowWriter(tmp_path / "rows.csv")
     master = Master(units, conns, step=s.simulation.T, observers=[rec, ref])
     result = master.run(s.simulation.n_steps, script=s.script_runner(s.simulation.T))
@@ -55,9 +55,12 @@ CASES = [("hover", ()), ("gust", ()), ("noisy-sensor", ()), ("tracking", ()),
          ("hover", ("initial.x=3", "initial.y=-4", "initial.z=1", "initial.theta=0.3"))]
 
 
+@pytest.mark.parametrize("background", [False, True])
 @pytest.mark.parametrize(("name", "overrides"), CASES)
-def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, overrides):
-    _, rec, ref, result = _run(name, tmp_path, *overrides)
+def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, overrides,
+                                                              background):
+    _, rec, ref, result = _run(name, tmp_path, *overrides, background=background)
+    assert rec._writer is None  # the helper, if any, has finished
     assert result.status == "completed"
     new, old = (tmp_path / "results.csv").read_bytes(), (tmp_path / "rows.csv").read_bytes()
     assert new.count(b"\n") == result.steps + 2  # header + points 0..n
@@ -67,9 +70,11 @@ def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, ov
     assert rec.data == {c: [r[j] for r in ref.rows] for j, c in enumerate(cols)}
 
 
+@pytest.mark.parametrize("background", [False, True])
 @pytest.mark.parametrize("flush_every", [1, 7, 50, 5000])
-def test_the_file_does_not_depend_on_how_often_it_is_flushed(tmp_path, flush_every):
-    _run("gust", tmp_path, stop_time=8.0, flush_every=flush_every)
+def test_the_file_does_not_depend_on_how_often_it_is_flushed(tmp_path, flush_every,
+                                                             background):
+    _run("gust", tmp_path, stop_time=8.0, flush_every=flush_every, background=background)
     assert (tmp_path / "results.csv").read_bytes() == (tmp_path / "rows.csv").read_bytes()
 
 
@@ -222,3 +227,50 @@ def test_summary_of_no_points(tmp_path):
     assert got["settle_time"] is None and got["final_error"] is None
     assert got["peak"]["u"] is None and got["peak"]["min_z"] is None
     assert got["max_tracking_error"] is None
+
+
+KILLED = """
+import os, sys
+from pathlib import Path
+from quadcosim.cosim.master import Master, Observer
+from quadcosim.cosim.run import Recorder
+
+class Counter:
+    name, feedthrough, INPUTS, OUTPUTS = "counter", False, (), ("a", "b")
+    def __init__(self):
+        self.inputs, self.outputs = [], [0.0, 0.0]
+    def setup(self, t0): pass
+    def do_step(self, k, t, h): self.outputs[:] = (k / 7, -k * 0.1)
+    def terminate(self): pass
+
+class Die(Observer):
+    def on_step(self, master, k, t):
+        if k == 1000:
+            os.kill(os.getpid(), 9)
+
+rec = Recorder(Path(sys.argv[1]), columns={"a": "counter.a", "b": "counter.b"},
+               flush_every=64, background=True)
+Master([Counter()], [], step=0.5, observers=[rec, Die()]).run(5000)
+"""
+
+
+def test_the_helper_writes_every_block_it_received_when_the_run_is_killed(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "results.csv"
+    proc = subprocess.run([sys.executable, "-c", KILLED, str(path)], timeout=60)
+    assert proc.returncode == -9
+    # point k shows the outputs of step k - 1 (point 0: the initial outputs)
+    want = ["time,a,b", "0.0,0.0,0.0"] + [f"{k * 0.5!r},{(k - 1) / 7!r},{-(k - 1) * 0.1!r}"
+                                         for k in range(1, 1001)]
+    deadline = time.monotonic() + 20
+    while True:  # the helper finishes on its own once its input closes
+        lines = path.read_text().split("\n")
+        if len(lines) - 1 >= 1 + 15 * 64 or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
+    assert lines[-1] == ""  # no torn line
+    # the 15 blocks of 64 points sent before point 1000 (the 16th was still being gathered)
+    assert lines[:-1] == want[:1 + 15 * 64]
