@@ -606,3 +606,29 @@ samples = 4
                       for r in rows)
     pushed = [e for _, e in by_force]
     assert pushed == sorted(pushed) and pushed[0] > 0.1
+
+
+def test_the_run_key_hashes_the_code_that_computes_a_run_and_no_other():
+    """The key's code digest covers the run's code (the co-simulation, the plant handle,
+    the worker's metrics) and not the planning, backends, store, report or figures: a
+    change to those keeps the runs already done."""
+    import hashlib
+
+    from quadcosim import __version__
+    from quadcosim.cosim import sweep as sw
+
+    pkg = ROOT
+    expected = {pkg / "fmu" / "plant.py", pkg / "cosim" / "run.py",
+                pkg / "cosim" / "controller.py", pkg / "cosim" / "units.py",
+                pkg / "cosim" / "master.py", pkg / "cosim" / "scenario.py",
+                pkg / "cosim" / "sweep" / "worker.py"}
+    files = {f.resolve() for f in sw.spec.run_files()}
+    assert expected <= files
+    for name in ("plots.py", "analysis.py", "sweep/report.py", "sweep/store.py",
+                 "sweep/backends.py", "sweep/spec.py", "sweep/__init__.py"):
+        assert pkg / "cosim" / name not in files, name
+    h = hashlib.sha256(__version__.encode())
+    for name in sw.RUN_MODULES:
+        rel = name.removeprefix("quadcosim.").split(".")
+        h.update(name.encode() + b"\0" + (pkg.joinpath(*rel[:-1]) / f"{rel[-1]}.py").read_bytes())
+    assert sw.code_digest() == h.hexdigest()
