@@ -632,3 +632,25 @@ def test_the_run_key_hashes_the_code_that_computes_a_run_and_no_other():
         rel = name.removeprefix("quadcosim.").split(".")
         h.update(name.encode() + b"\0" + (pkg.joinpath(*rel[:-1]) / f"{rel[-1]}.py").read_bytes())
     assert sw.code_digest() == h.hexdigest()
+
+
+def test_raising_samples_keeps_every_earlier_draw_of_every_kind(tmp_path, fmu_path):
+    """Each axis draws its samples from one stream in one call: the first n draws do not
+    depend on how many follow (odd counts too: integers come two from one 64-bit word)."""
+    text = """
+scenario = "{base}"
+seed = 3
+samples = {n}
+[axes]
+"initial.x" = {{ uniform = [-1.0, 1.0] }}
+"initial.y" = {{ normal = [0.0, 0.2] }}
+"sensor.seed" = {{ integers = [0, 7] }}
+"plant.mass" = {{ values = [0.5, 0.55] }}
+"""
+    few = load_spec(write_spec(tmp_path, text, name="few.toml", n=7))
+    many = load_spec(write_spec(tmp_path, text, name="many.toml", n=1001))
+    for g in range(2):  # each grid point sees the same first 7 samples
+        a = few.runs[7 * g:7 * g + 7]
+        b = many.runs[1001 * g:1001 * g + 7]
+        assert [(r.key, r.values) for r in a] == [(r.key, r.values) for r in b]
+    assert len({r.values["sensor.seed"] for r in many.runs}) == 8  # every integer drawn

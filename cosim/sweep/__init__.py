@@ -18,9 +18,9 @@ order it ran:
 - a run that fails (invalid parameters, divergence, an FMU error, a crashed worker) is a
   row with its error; a worker that dies has its runs retried on another.
 
-Sample ``s`` of axis ``a`` is drawn from its own stream, seeded by ``(seed, s, a)``:
-raising ``samples`` keeps the runs already done, and adding an axis does not move the
-draws of the others.
+Each sampled axis ``a`` draws its samples in order from a stream of its own, seeded by
+``(seed, a)``: raising ``samples`` keeps the runs already done, and adding an axis does
+not move the draws of the others.
 
 Modules: :mod:`.spec` (the spec and its plan), :mod:`.worker` (one run), :mod:`.backends`
 (local pool, Dask), :mod:`.store` (runs.jsonl and the table), :mod:`.report` (the summary);

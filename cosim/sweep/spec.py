@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import gc
 import hashlib
 import itertools
 import json
@@ -75,12 +77,17 @@ class Axis(_Strict):
         lo, hi, n = self.linspace
         return [float(v) for v in np.linspace(lo, hi, n)]
 
-    def draw(self, rng: np.random.Generator):
+    def draws(self, seed: int, key: str, n: int) -> list:
+        """The first n draws of this axis: one stream per axis, seeded by (seed, key), drawn
+        in one call; draw s is the same for any n > s (the generator fills its output in
+        order), so raising ``samples`` keeps the runs already planned."""
+        rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(key.encode())]))
         if self.uniform is not None:
-            return float(rng.uniform(*self.uniform))
+            return rng.uniform(*self.uniform, size=n).tolist()
         if self.normal is not None:
-            return float(rng.normal(*self.normal))
-        return int(rng.integers(self.integers[0], self.integers[1], endpoint=True))
+            return rng.normal(*self.normal, size=n).tolist()
+        return rng.integers(self.integers[0], self.integers[1], size=n,
+                            endpoint=True).tolist()
 
     def nominal(self):
         """A representative value (to check the key before any run)."""
@@ -263,6 +270,19 @@ def fmu_digest(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+#: json.dumps of a str (its C encoder, without the per-call set-up)
+_json_str = json.encoder.encode_basestring_ascii
+
+
+def _assignments(key: str, values: list) -> list[str]:
+    """``key=value`` texts of an axis's values (as :func:`toml_value`; finite floats by
+    repr in one pass)."""
+    if all(type(v) is float for v in values) and all(map(math.isfinite, values)):
+        prefix = key + "="
+        return [prefix + r for r in map(repr, values)]
+    return [f"{key}={toml_value(v)}" for v in values]
+
+
 def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None = None,
               fmu: str | Path | None = None) -> Sweep:
     """Read and validate a sweep spec and plan its runs (SpecError lists the problems)."""
@@ -340,25 +360,59 @@ def load_spec(path: str | Path, *, seed: int | None = None, samples: int | None 
         raise SpecError([f"{source}: {n_runs:,} runs planned, more than {MAX_RUNS:,} in one "
                          "sweep: split the study into several specs"])
     code = code_digest()
-    grid_points = [dict(zip(grid_keys, combo, strict=True))
-                   for combo in itertools.product(*(spec.axes[k].grid() for k in grid_keys))]
     n_samples = spec.samples or 1
-    draws = [{k: spec.axes[k].draw(_stream(spec.seed, s, k)) for k in random_keys}
-             for s in range(n_samples)] if random_keys else [{}]
-    runs = []
-    for g, point in enumerate(grid_points):
-        for s, drawn in enumerate(draws):
-            values = {}
-            for k in spec.axes:  # in the spec's order
-                v = point[k] if k in point else drawn[k]
-                if k in scale:
-                    v = float(v) * scale[k]
-                values[k] = v
-            overrides = tuple(fixed + [f"{k}={toml_value(v)}" for k, v in values.items()])
-            digest = hashlib.sha256(json.dumps([base_text, overrides, fmu_sha, code]).encode())
-            runs.append(Run(g * n_samples + s, values, overrides, digest.hexdigest()[:20]))
+    # each axis's values (scaled) and their override texts, once: the grid's points, and
+    # for a distribution its n_samples draws from one stream of its own (vectorised)
+    col_values, col_texts, col_json = {}, {}, {}
+    for k, axis in spec.axes.items():
+        vals = axis.grid() if not axis.random else axis.draws(spec.seed, k, n_samples)
+        if k in scale:
+            vals = [float(v) * scale[k] for v in vals]
+        col_values[k], col_texts[k] = vals, _assignments(k, vals)
+        col_json[k] = list(map(_json_str, col_texts[k]))
+    # the key is sha256 of json.dumps([base_text, overrides, fmu_sha, code]) (a list of
+    # strings is dumped as its dumped items, ", "-joined): the head, the same for every
+    # run, is hashed once, the items are dumped once per value
+    head = hashlib.sha256(("[" + json.dumps(base_text) + ", [").encode())
+    tail = "], " + json.dumps(fmu_sha) + ", " + json.dumps(code) + "]"
+    fixed_json = list(map(_json_str, fixed))
+    order = list(spec.axes)
+    runs: list[Run] = []
+    with _no_gc():  # the plan only grows: collector passes over it would find nothing
+        _plan(runs, spec, grid_keys, n_samples, order, col_values, col_texts, col_json,
+              fixed, fixed_json, head, tail)
     return Sweep(spec, path, base_path, base_text, runs, fmu_sha, code)
 
 
-def _stream(seed: int, sample: int, key: str) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, sample, zlib.crc32(key.encode())]))
+@contextlib.contextmanager
+def _no_gc():
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def _plan(runs, spec, grid_keys, n_samples, order, col_values, col_texts, col_json, fixed,
+          fixed_json, head, tail) -> None:
+    """Append the runs: the grid points crossed with the samples, in run order."""
+    index = 0
+    for combo in itertools.product(*(range(spec.axes[k].size()) for k in grid_keys)):
+        at = dict(zip(grid_keys, combo, strict=True))
+
+        def column(c, k, at=at):  # the axis's entries over the samples of this point
+            return itertools.repeat(c[k][at[k]], n_samples) if k in at else c[k]
+
+        rows = zip(zip(*(column(col_values, k) for k in order), strict=False),
+                   zip(*(column(col_texts, k) for k in order), strict=False),
+                   zip(*(column(col_json, k) for k in order), strict=False), strict=False)
+        for vals, texts, dumped in itertools.islice(rows, n_samples):
+            h = head.copy()
+            h.update((", ".join((*fixed_json, *dumped)) + tail).encode())
+            runs.append(Run(index, dict(zip(order, vals, strict=True)), (*fixed, *texts),
+                            h.hexdigest()[:20]))
+            index += 1
+
+
