@@ -654,3 +654,63 @@ samples = {n}
         b = many.runs[1001 * g:1001 * g + 7]
         assert [(r.key, r.values) for r in a] == [(r.key, r.values) for r in b]
     assert len({r.values["sensor.seed"] for r in many.runs}) == 8  # every integer drawn
+
+
+SHORT = """
+name = "short"
+scenario = "{base}"
+seed = 9
+samples = 48
+
+[set]
+"simulation.stop_time" = 1.0
+
+[axes]
+"initial.x" = {{ uniform = [-0.5, 0.5] }}
+"sensor.noise_angle" = {{ uniform = [0.0, 0.001] }}
+"sensor.seed" = {{ integers = [0, 1000] }}
+"""
+
+
+def test_dask_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fmu_path,
+                                                                    monkeypatch):
+    """Once a run's time is known the Dask tasks carry several runs; a worker killed with
+    chunks in flight loses nothing: every run once, the local pool's table."""
+    from distributed import Client
+
+    from quadcosim.cosim.sweep import backends
+
+    sweep = load_spec(write_spec(tmp_path, SHORT))
+    run_sweep(sweep, tmp_path / "local", workers=2, progress=False, figures=False)
+    sizes = []
+    real = backends.chunk_size
+
+    def recorded(*args):
+        sizes.append(real(*args))
+        return sizes[-1]
+
+    monkeypatch.setattr(backends, "chunk_size", recorded)
+    killed = []
+    with _cluster() as cluster, Client(cluster.scheduler_address) as client:
+        pids = list(client.run(os.getpid).values())
+
+        def kill_one(rec):
+            if len(sizes) > 2 and max(sizes) > 1 and not killed:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+
+        out = run_sweep(sweep, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                        progress=False, figures=False, on_result=kill_one)
+    assert max(sizes) > 1 and killed
+    assert out.executed == 48
+    assert sorted(jsonl_keys(tmp_path / "dask")) == sorted(r.key for r in sweep.runs)
+    same_table(tmp_path / "local", tmp_path / "dask")
+
+
+def test_the_chunk_size_follows_the_run_time():
+    from quadcosim.cosim.sweep.backends import TASK_SECONDS, chunk_size
+
+    assert chunk_size(TASK_SECONDS / 10, 10_000, 2) == 10  # about TASK_SECONDS a task
+    assert chunk_size(TASK_SECONDS * 3, 10_000, 2) == 1  # long runs: one a task
+    assert chunk_size(TASK_SECONDS / 1000, 80, 2) == 10  # the tail spreads over workers
+    assert chunk_size(0.0, 3, 4) == 1

@@ -5,11 +5,19 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import statistics
 from collections.abc import Callable
 from pathlib import Path
 
 from .spec import Run, SpecError
-from .worker import WorkerMismatch, _error_metrics, _pool_execute, _pool_init, execute
+from .worker import (
+    WorkerMismatch,
+    _error_metrics,
+    _pool_execute,
+    _pool_init,
+    execute,
+    execute_chunk,
+)
 
 #: A worker process that dies while running a run: this many attempts, then an error row.
 MAX_ATTEMPTS = 3
@@ -120,7 +128,9 @@ def _stop_pool(pool) -> None:
 def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
               log: Callable[[str], None]) -> None:
     """An existing dask.distributed cluster: the FMU and the base scenario go to every
-    worker once; the scheduler retries the runs of a worker that dies."""
+    worker once; a task carries a chunk of runs (:func:`chunk_size`: one run per task
+    until a run's time is known); the scheduler retries the tasks of a worker that dies,
+    and a chunk that it gives up on is run again one run per task."""
     try:
         from distributed import Client, as_completed
         from distributed.scheduler import KilledWorker
@@ -136,17 +146,44 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
         shared = dict(context)
         shared["fmu"] = Path(context["fmu"]).read_bytes()
         ctx_future = client.scatter(shared, broadcast=True)
-        by_key = {}
-        for run in runs:
-            fut = client.submit(execute, run.overrides, ctx_future,
-                                key=f"quadcosim-run-{run.key}", pure=False)
-            by_key[fut.key] = (fut, run)
+        slots = max(1, sum(w.get("nthreads", 1) for w in
+                           client.scheduler_info().get("workers", {}).values()))
+        queue = list(reversed(runs))  # pop() from the end: run order
+        inflight: dict[str, tuple] = {}  # future key -> (future, runs)
+        pending = as_completed()
+        times: list[float] = []
+
+        def submit(chunk: list[Run]) -> None:
+            if len(chunk) == 1:
+                fut = client.submit(execute, chunk[0].overrides, ctx_future,
+                                    key=f"quadcosim-run-{chunk[0].key}", pure=False)
+            else:
+                fut = client.submit(execute_chunk, [r.overrides for r in chunk], ctx_future,
+                                    key=f"quadcosim-runs-{chunk[0].key}-{len(chunk)}",
+                                    pure=False)
+            inflight[fut.key] = (fut, chunk)
+            pending.add(fut)
+
+        def refill() -> None:
+            # first one run per task, to time a run; then chunks of about TASK_SECONDS of
+            # work (the scheduler's cost per task shared by the runs of a chunk), small
+            # enough that every worker has several tasks to take
+            while queue and len(inflight) < 2 * slots:
+                size = chunk_size(statistics.median(times), len(queue), slots) \
+                    if len(times) >= min(slots, len(runs)) else 1
+                submit([queue.pop() for _ in range(min(size, len(queue)))])
+
         try:
-            for fut in as_completed([f for f, _ in by_key.values()]):
-                _, run = by_key.pop(fut.key)
+            refill()
+            for fut in pending:
+                _, chunk = inflight.pop(fut.key)
                 try:
                     result = fut.result()
-                except KilledWorker as e:  # the scheduler gave up on it: rerun retries
+                except KilledWorker as e:  # the scheduler gave up on it
+                    if len(chunk) > 1:  # blame only the run that kills its worker
+                        for run in chunk:
+                            submit([run])
+                        continue
                     result = {"metrics": _error_metrics(f"its workers died while running it "
                                                         f"({e})"),
                               "wall_time": None, "pid": None, "retry": True}
@@ -154,8 +191,24 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                     raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
                         from None
                 fut.release()
-                done(run, result)
+                results = result if len(chunk) > 1 else [result]
+                for run, res in zip(chunk, results, strict=True):
+                    if res.get("wall_time") is not None:
+                        times.append(res["wall_time"])
+                    done(run, res)
+                refill()
         except BaseException:
             with contextlib.suppress(Exception):
-                client.cancel([f for f, _ in by_key.values()], force=True)
+                client.cancel([f for f, _ in inflight.values()], force=True)
             raise
+
+
+#: A Dask task carries about this much work [s] once a run's time is known.
+TASK_SECONDS = 0.5
+
+
+def chunk_size(run_seconds: float, remaining: int, slots: int) -> int:
+    """Runs per Dask task: about TASK_SECONDS of work, at most a quarter of the remaining
+    runs per worker thread (so that the last tasks spread over the workers), at least 1."""
+    by_time = int(TASK_SECONDS / max(run_seconds, 1e-6))
+    return max(1, min(by_time, remaining // (4 * slots)))

@@ -118,6 +118,11 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
     return {"metrics": metrics, "wall_time": time.perf_counter() - t0, "pid": os.getpid()}
 
 
+def execute_chunk(chunk: list[tuple[str, ...]], context: dict) -> list[dict]:
+    """:func:`execute` for each overrides of a chunk, in order (one Dask task)."""
+    return [execute(overrides, context) for overrides in chunk]
+
+
 class WorkerMismatch(RuntimeError):
     """A worker's quadcosim is not the sweep's."""
 
