@@ -714,3 +714,13 @@ def test_the_chunk_size_follows_the_run_time():
     assert chunk_size(TASK_SECONDS * 3, 10_000, 2) == 1  # long runs: one a task
     assert chunk_size(TASK_SECONDS / 1000, 80, 2) == 10  # the tail spreads over workers
     assert chunk_size(0.0, 3, 4) == 1
+
+
+def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch):
+    from quadcosim.cosim.sweep import store, write_table
+
+    sweep, folder, out = small
+    monkeypatch.setattr(store, "BATCH_ROWS", 5)  # 12 rows: batches of 5, 5, 2
+    write_table(sweep, out.rows, tmp_path)
+    same_table(folder, tmp_path)
+    assert pq.ParquetFile(tmp_path / "runs.parquet").metadata.num_row_groups == 3

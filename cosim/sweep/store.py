@@ -109,8 +109,14 @@ def columns(sweep: Sweep) -> dict[str, str]:
             **{k: _axis_type(sweep, k) for k in sweep.spec.axes}, **METRICS}
 
 
+#: Rows per Parquet row group (and per batch made of the rows): the table is written in
+#: batches, never held whole in Arrow's memory.
+BATCH_ROWS = 8192
+
+
 def write_table(sweep: Sweep, rows: list[dict], out: Path) -> list[Path]:
-    """runs.parquet and runs.csv (floats written so that they read back exactly)."""
+    """runs.parquet and runs.csv (floats written so that they read back exactly), both
+    streamed in batches of BATCH_ROWS rows."""
     import csv
 
     import pyarrow as pa
@@ -120,17 +126,18 @@ def write_table(sweep: Sweep, rows: list[dict], out: Path) -> list[Path]:
     types = {"int64": pa.int64(), "float64": pa.float64(), "string": pa.string(),
              "bool": pa.bool_()}
     schema = pa.schema([(k, types[t]) for k, t in cols.items()])
-    data = {k: [_cast(r.get(k), t) for r in rows] for k, t in cols.items()}
-    tmp = out / ".runs.parquet.part"
-    pq.write_table(pa.table(data, schema=schema), tmp)
-    os.replace(tmp, out / "runs.parquet")
-    tmp = out / ".runs.csv.part"
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
+    tmp_pq, tmp_csv = out / ".runs.parquet.part", out / ".runs.csv.part"
+    with pq.ParquetWriter(tmp_pq, schema) as pw, \
+            open(tmp_csv, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(cols)
-        for r in rows:
-            w.writerow([_csv(_cast(r.get(k), t)) for k, t in cols.items()])
-    os.replace(tmp, out / "runs.csv")
+        for i in range(0, max(len(rows), 1), BATCH_ROWS):
+            batch = rows[i:i + BATCH_ROWS]
+            data = {k: [_cast(r.get(k), t) for r in batch] for k, t in cols.items()}
+            pw.write_table(pa.table(data, schema=schema))
+            w.writerows(zip(*([_csv(v) for v in data[k]] for k in cols), strict=True))
+    os.replace(tmp_pq, out / "runs.parquet")
+    os.replace(tmp_csv, out / "runs.csv")
     return [out / "runs.parquet", out / "runs.csv"]
 
 
