@@ -46,6 +46,12 @@ repeats (best: the highest rate, the lowest time).
    temporary folder (base scenarios/robust-hover.toml with ``simulation.stop_time =
    1.0``: 14 steps, a few milliseconds a run), where the overhead shows most.
 
+3. scale, in a process of its own (its peak resident memory is the figure): planning
+   --plan-samples samples (default 100,000) of robustness.toml's 11 sampled axes (target:
+   100,000 under 2 s), then a sweep of --scale-runs runs (default 2,000) of 2 s flights on
+   a LocalCluster of 2 workers: its time, rate and the process's peak RSS, and the time
+   100,000 runs would take at that rate.
+
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
 about 3 minutes on two cores (the default --runs is the study's own 500 runs: with
@@ -53,6 +59,7 @@ fewer, the fixed cost of a sweep and the machine's noise weigh more; 200 runs ga
 speed-ups from 1.76 to 2.01 over four runs of the benchmark).
 
     python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 3]
+                                [--plan-samples 100000] [--scale-runs 2000]
 """
 
 from __future__ import annotations
@@ -194,17 +201,72 @@ def _ratio(num: list[dict], den: list[dict], key: str) -> tuple[float, float]:
     return bn / bd, mn / md
 
 
-def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> None:
-    """ms of wall time per run, Dask minus the local pool."""
+def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> float:
+    """ms of wall time per run, Dask minus the local pool; returns the median overhead as
+    a share of the local pool's median wall time per run."""
     walls_d, walls_l = _col(dask, "wall"), _col(local, "wall")
     best = (min(walls_d) - min(walls_l)) / n
     med = (statistics.median(walls_d) - statistics.median(walls_l)) / n
     _row("overhead, ms per run, start-up included: (Dask - local wall) / N",
          best * 1e3, med * 1e3, fmt=".2f")
+    _row("local pool, ms of wall time per run", min(walls_l) / n * 1e3,
+         statistics.median(walls_l) / n * 1e3, fmt=".2f")
     (bd, md), (bl, ml) = (_bm(_col(dask, "steady"), high=True),
                           _bm(_col(local, "steady"), high=True))
     _row("overhead, ms per run, steady: 1 / Dask rate - 1 / local rate",
          (1 / bd - 1 / bl) * 1e3, (1 / md - 1 / ml) * 1e3, fmt=".2f")
+    return med / (statistics.median(walls_l) / n)
+
+
+# ---- 3. scale ------------------------------------------------------------------------------
+
+SCALE_STOP = 2.0  # [s] simulated per run of the scale sweep
+
+
+def write_scale_spec(folder: Path, samples: int) -> Path:
+    """robustness.toml's 11 sampled axes on its base scenario, flights of SCALE_STOP s."""
+    text = SPEC.read_text(encoding="utf-8")
+    text = text.replace('scenario = "robust-hover.toml"',
+                        f"scenario = {json.dumps(str(SHORT_BASE.resolve()))}")
+    text = text.replace("samples = 500", f"samples = {samples}")
+    text = text.replace("[axes]", f'[set]\n"simulation.stop_time" = {SCALE_STOP!r}\n\n[axes]')
+    path = folder / f"scale-{samples}.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def scale_child(samples: int, sweep_runs: int, out: Path) -> None:
+    """In a process of its own (its peak RSS is the figure): plan `samples` runs; then, if
+    sweep_runs, plan and run that many on a LocalCluster of WORKERS workers."""
+    import resource
+
+    tmp = out.parent
+    t0 = time.perf_counter()
+    sweep = load_spec(write_scale_spec(tmp, samples))
+    res = {"plan_s": time.perf_counter() - t0, "planned": len(sweep.runs),
+           "plan_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    if sweep_runs:
+        from distributed import LocalCluster
+
+        del sweep
+        sweep = load_spec(write_scale_spec(tmp, sweep_runs))
+        with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address=None) as cluster:
+            t = timed_sweep(sweep, tmp / "scale-out", scheduler=cluster.scheduler_address)
+        res.update(sweep_runs=sweep_runs, sweep_s=t["wall"], rate=t["rate"],
+                   run_s=t["run"],
+                   sweep_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    out.write_text(json.dumps(res))
+
+
+def scale(samples: int, sweep_runs: int) -> dict:
+    import subprocess
+
+    with tempfile.TemporaryDirectory(prefix="bench_sweep-scale-") as tmp:
+        out = Path(tmp) / "scale.json"
+        subprocess.run([sys.executable, __file__, "--scale-child", str(samples),
+                        str(sweep_runs), str(out)], check=True)
+        return json.loads(out.read_text())
 
 
 def _pid_note(label: str, results: list[dict], expected: int) -> None:
@@ -223,7 +285,17 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
     ap.add_argument("--repeat", type=int, default=3,
                     help="repeats of every sweep, interleaved (default 3)")
+    ap.add_argument("--plan-samples", type=int, default=100_000,
+                    help="samples planned in section 3 (default 100000)")
+    ap.add_argument("--scale-runs", type=int, default=2000,
+                    help=f"runs of {SCALE_STOP:g} s swept on a LocalCluster in section 3 "
+                         "(default 2000; 0: none)")
+    ap.add_argument("--scale-child", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.scale_child:
+        n, m, out = args.scale_child
+        scale_child(int(n), int(m), Path(out))
+        return 0
     if args.runs < 2 or args.short_runs < 2 or args.repeat < 1:
         ap.error("--runs and --short-runs must be at least 2, --repeat at least 1")
 
@@ -262,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
                                                     workers=WORKERS))
                 r["short_dask"].append(timed_sweep(short_sweep, tmp / f"short-dask-{i}",
                                                    scheduler=address))
+    sc = scale(args.plan_samples, args.scale_runs)
     total = time.perf_counter() - t_start
 
     print(f"Sweeps through quadcosim.cosim.sweep.run_sweep: {SPEC.name}, {args.runs} runs "
@@ -318,7 +391,11 @@ def main(argv: list[str] | None = None) -> int:
         _sweep_rows("local pool", local)
         _sweep_rows("Dask      ", dask)
         print("-" * width)
-        _overhead_rows(dask, local, n)
+        share = _overhead_rows(dask, local, n)
+        if n == args.runs:
+            verdict = "PASS" if share <= 0.10 else "FAIL"
+            print(f"target: Dask's overhead per run at most 10 % of the local pool's time "
+                  f"per run (medians, start-up included): {100 * share:.1f} %: {verdict}")
         ratio = _ratio(dask, local, "rate")
         _row("rate Dask / local pool, start-up included", *ratio, fmt=".2f")
         _pid_note("local pool", local, WORKERS)
@@ -331,6 +408,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"local pool, {WORKERS} workers, long runs, runs/s with start-up: {b1:.1f} best, "
           f"{m1:.1f} median with no cluster up (section 1);\n{b2:.1f} best, {m2:.1f} median "
           f"beside the idle cluster (section 2, the baseline above): ratio {b2 / b1:.2f}")
+
+    # 3
+    print()
+    width = _head(f"3. scale: {SPEC.name}'s 11 sampled axes, {SCALE_STOP:g} s flights, "
+                  "each in a process of its own")
+    print(f"planning {sc['planned']:,} runs: {sc['plan_s']:.2f} s, peak RSS "
+          f"{sc['plan_rss_mb']:.0f} MB")
+    print(f"target: planning 100,000 runs under 2 s: "
+          f"{'PASS' if sc['planned'] >= 100_000 and sc['plan_s'] < 2 else 'FAIL'}")
+    if args.scale_runs:
+        per = sc["sweep_s"] / sc["sweep_runs"]
+        print(f"a sweep of {sc['sweep_runs']:,} runs on a LocalCluster ({WORKERS} x 1 "
+              f"thread): {sc['sweep_s']:.1f} s ({sc['rate']:.0f} runs/s, "
+              f"{sc['run_s'] * 1e3:.1f} ms a run in a worker), peak RSS of the sweep's "
+              f"process {sc['sweep_rss_mb']:.0f} MB (planning {sc['plan_rss_mb']:.0f} MB of "
+              f"{sc['planned']:,} runs included)")
+        print(f"at that rate 100,000 runs take {100_000 * per / 60:.0f} min "
+              f"(extrapolated, not run)")
     sys.stdout.flush()
     return 0
 
