@@ -724,3 +724,14 @@ def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch)
     write_table(sweep, out.rows, tmp_path)
     same_table(folder, tmp_path)
     assert pq.ParquetFile(tmp_path / "runs.parquet").metadata.num_row_groups == 3
+
+
+def test_the_run_and_sweep_modules_load_no_heavy_library():
+    """matplotlib, Dask, pyarrow, python-control, tqdm: loaded where used, not on import
+    (`quadcosim run` and `verify` start fast)."""
+    code = ("import sys, quadcosim.cli, quadcosim.cosim.run, quadcosim.cosim.sweep; "
+            "print(sorted(m for m in ('matplotlib', 'distributed', 'dask', 'pyarrow', "
+            "'control', 'tqdm', 'scipy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
