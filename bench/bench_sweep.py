@@ -252,7 +252,8 @@ def scale_child(samples: int, sweep_runs: int, out: Path) -> None:
         sweep = load_spec(write_scale_spec(tmp, sweep_runs))
         with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
                           host="127.0.0.1", dashboard_address=None) as cluster:
-            t = timed_sweep(sweep, tmp / "scale-out", scheduler=cluster.scheduler_address)
+            t = timed_sweep(sweep, Path(tempfile.mkdtemp(dir=tmp, prefix="scale-out-")),
+                            scheduler=cluster.scheduler_address)
         res.update(sweep_runs=sweep_runs, sweep_s=t["wall"], rate=t["rate"],
                    run_s=t["run"],
                    sweep_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)

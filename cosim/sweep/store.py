@@ -12,9 +12,17 @@ from .spec import Run, SpecError, Sweep, toml_value
 from .worker import METRICS
 
 
+def _kept(rec: dict) -> dict:
+    """What the store keeps in memory of a record: its metrics and whether it is to be
+    retried (the plan has the values; a sweep of many runs keeps its memory small)."""
+    return {"metrics": rec["metrics"], "retry": True} if rec.get("retry") \
+        else {"metrics": rec["metrics"]}
+
+
 class Store:
     """``runs.jsonl`` in the output folder: one line per finished run, appended and flushed
-    as it arrives, read back to resume; a lock keeps two sweeps out of one folder.
+    as it arrives, read back to resume (``results``: key -> the record's metrics); a lock
+    keeps two sweeps out of one folder.
 
     A record marked ``retry`` (a run whose workers kept dying) is shown in the table but
     run again by the next sweep into the folder."""
@@ -58,7 +66,7 @@ class Store:
         for line in data.decode("utf-8", errors="replace").splitlines():
             try:
                 rec = json.loads(line)
-                self.results[rec["key"]] = rec
+                self.results[rec["key"]] = _kept(rec)
             except (json.JSONDecodeError, KeyError, TypeError):
                 self.torn += 1
 
@@ -70,7 +78,7 @@ class Store:
         rec = {"key": run.key, "run": run.index, "values": run.values, **result}
         self._file.write(json.dumps(rec, allow_nan=True) + "\n")
         self._file.flush()
-        self.results[run.key] = rec
+        self.results[run.key] = _kept(rec)
         return rec
 
     def close(self) -> None:
