@@ -344,6 +344,94 @@ def write_figures(results_csv: str | Path, out_dir: str | Path, title: str | Non
     return paths
 
 
+# ---- drawing beside the run -----------------------------------------------------------
+
+#: A painter process: imports matplotlib at once (the slow part: about half a second),
+#: then reads one pickled job from stdin (None: nothing to draw) and writes that figure.
+_PAINTER = """
+import pickle, sys
+from quadcosim.cosim import plots
+import matplotlib.backends.backend_agg, matplotlib.figure
+try:
+    job = pickle.load(sys.stdin.buffer)
+except EOFError:  # let go without a job
+    job = None
+if job is not None:
+    which, results, path, title, saturation = job
+    if which == "fig4":
+        plots.figure4(results, path, title)
+    else:
+        plots.figure5(results, path, title, saturation)
+"""
+
+
+class Painters:
+    """Two processes, started before a run, that load matplotlib while the run goes and
+    then draw fig4.png and fig5.png at the same time (:meth:`write`): the figures cost the
+    run's wall time about one figure's drawing. Where no process can be started, or one
+    fails, the figure is drawn in this process (the same code, the same file). Each runs
+    in a session of its own (Ctrl-C at the terminal is the run's), and exits when its
+    input closes."""
+
+    def __init__(self):
+        import subprocess
+        import sys
+
+        self._procs = {}
+        self.drawn: set[str] = set()  # the figures the painters drew
+        for which in ("fig4", "fig5"):
+            try:
+                self._procs[which] = subprocess.Popen(
+                    [sys.executable, "-c", _PAINTER], stdin=subprocess.PIPE,
+                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                    start_new_session=True)
+            except OSError:
+                pass
+
+    def write(self, out_dir: str | Path, results: Results, title: str | None = None,
+              saturation: Mapping[str, float] | None = None) -> list[Path]:
+        """Write ``out_dir/fig4.png`` and ``out_dir/fig5.png`` (see :func:`write_figures`)."""
+        import pickle
+
+        out_dir = Path(out_dir)
+        paths = {"fig4": out_dir / "fig4.png", "fig5": out_dir / "fig5.png"}
+        data = {k: np.asarray(v, dtype=float) for k, v in results.items()}
+        _check(data, ["time"])
+        sent = []
+        for which, proc in self._procs.items():
+            try:
+                pickle.dump((which, data, paths[which], title, saturation), proc.stdin)
+                proc.stdin.close()
+                sent.append(which)
+            except OSError:
+                pass
+        done = set()
+        for which in sent:
+            proc = self._procs.pop(which)
+            proc.stderr.read()
+            if proc.wait() == 0 and paths[which].exists():
+                done.add(which)
+        self.close()
+        self.drawn = done
+        for which in ("fig4", "fig5"):  # what no painter drew, drawn here
+            if which not in done:
+                if which == "fig4":
+                    figure4(data, paths[which], title)
+                else:
+                    figure5(data, paths[which], title, saturation)
+        return [paths["fig4"], paths["fig5"]]
+
+    def close(self) -> None:
+        """Let the painters go without drawing."""
+        for proc in self._procs.values():
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            proc.wait()
+        self._procs = {}
+
+
 # ---- sweeps --------------------------------------------------------------------------
 
 def write_sweep_figures(summary: Mapping, rows: list[Mapping], out_dir: str | Path) -> list[Path]:
