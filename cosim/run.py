@@ -315,25 +315,20 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     if progress is not False:
         obs.append(Progress(n, float(T), enabled=progress))
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
-    painters = None
-    if out is not None and figures:  # they load matplotlib while the run goes
-        from .plots import Painters
+    result = master.run(n, script=scenario.script_runner(T))
+    arrays = recorder.arrays
+    summary = summarize(arrays, scenario, result)
+    files = []
+    if out is not None:
+        files.append(out / "results.csv")
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        files.append(out / "summary.json")
+        if figures:
+            from .plots import write_figures
 
-        painters = Painters()
-    try:
-        result = master.run(n, script=scenario.script_runner(T))
-        arrays = recorder.arrays
-        summary = summarize(arrays, scenario, result)
-        files = []
-        if out is not None:
-            files.append(out / "results.csv")
-            (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            files.append(out / "summary.json")
-            if painters is not None:
-                c = scenario.controller
-                files += painters.write(out, arrays, title=f"{scenario.name}: {result.status}",
-                                        saturation={"theta": c.M_theta1, "phi": c.M_phi1})
-    finally:
-        if painters is not None:
-            painters.close()
+            c = scenario.controller
+            files += write_figures(out / "results.csv", out,
+                                   title=f"{scenario.name}: {result.status}",
+                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1},
+                                   results=arrays)
     return RunOutput(result, summary, recorder.data, files)

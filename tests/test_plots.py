@@ -285,26 +285,3 @@ def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, whic
     # stacked panels do not overlap one another
     for upper, lower in zip(fig.axes, fig.axes[1:], strict=False):
         assert lower.get_window_extent(r).y1 < upper.get_window_extent(r).y0
-
-
-@pytest.mark.parametrize("painters", [True, False])
-def test_painter_processes_draw_the_same_files(tmp_path, data, monkeypatch, painters):
-    """fig4.png and fig5.png drawn by the painter processes (or, where none can start, in
-    this process) are byte for byte the files write_figures draws here."""
-    d, _ = _with_saturation_flags(data)
-    plots.write_figures(None, tmp_path / "here", title="t", saturation={"phi": 2.0},
-                        results=d)
-    if not painters:
-        import subprocess
-
-        def no_process(*a, **k):
-            raise OSError("no processes here")
-
-        monkeypatch.setattr(subprocess, "Popen", no_process)
-    p = plots.Painters()
-    paths = p.write(tmp_path / "there", d, title="t", saturation={"phi": 2.0})
-    assert p.drawn == ({"fig4", "fig5"} if painters else set())
-    assert [q.name for q in paths] == ["fig4.png", "fig5.png"]
-    for name in ("fig4.png", "fig5.png"):
-        assert (tmp_path / "there" / name).read_bytes() == \
-            (tmp_path / "here" / name).read_bytes()
