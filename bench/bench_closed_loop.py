@@ -159,7 +159,7 @@ def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
 
 PARTS = (
     ("time_of", "Master.time_of(k) (Fraction k T -> float)"),
-    ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} transfers)"),
+    ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} connections)"),
     ("plant", "PlantUnit.do_step: set {n_in} inputs, fmi2DoStep, get {n_out} outputs"),
     ("controller", "ControllerUnit.do_step"),
     ("check", "check_finite, plant + controller"),

@@ -369,8 +369,10 @@ class ControllerUnit:
         o[14:17] = ct[0:3]
         o[17:20] = cp[0:3]
         Mt, Mp = gains.M_theta, gains.M_phi
-        o[20:24] = [float(abs(ct[3 + i]) > Mt[i]) for i in range(4)]
-        o[24:28] = [float(abs(cp[3 + i]) > Mp[i]) for i in range(4)]
+        o[20:24] = (float(abs(ct[3]) > Mt[0]), float(abs(ct[4]) > Mt[1]),
+                    float(abs(ct[5]) > Mt[2]), float(abs(ct[6]) > Mt[3]))
+        o[24:28] = (float(abs(cp[3]) > Mp[0]), float(abs(cp[4]) > Mp[1]),
+                    float(abs(cp[5]) > Mp[2]), float(abs(cp[6]) > Mp[3]))
         o[28] = float(limited)
 
     def terminate(self) -> None:
