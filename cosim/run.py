@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import math
 import os
+import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import proof
+import numpy as np
+
+from . import csvblocks, proof
+from .csvblocks import rows_text
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
 from .system import record_columns
@@ -33,51 +38,149 @@ COLUMNS = {
 }
 
 
+def format_rows(table: np.ndarray) -> str:
+    """CSV lines of a float table (see :func:`quadcosim.cosim.csvblocks.rows_text`)."""
+    return rows_text(table.tolist())
+
+
 class Recorder(Observer):
-    """Writes results.csv row by row as the run goes (flushed every ``flush_every`` rows
-    and at the end, whatever the end), and keeps the columns for the summary."""
+    """Writes results.csv as the run goes and keeps the columns for the summary.
+
+    Each communication point costs a copy of the output lists of the recorded units;
+    every ``flush_every`` rows the rows gathered are turned into one float64 block
+    (columns picked with numpy), written to the file as CSV text in one piece and flushed
+    (and at the end, whatever the end). ``keep=False`` keeps nothing once written (a long
+    live session's memory stays flat). The values are the units' floats: a row of
+    results.csv reads back to exactly what the units output at that point.
+
+    ``background=True`` (a run as fast as possible) hands the blocks to a helper process
+    that turns them into text and appends them, on another processor: the text of the
+    floats, which costs about as much as a step of the plant, leaves the loop. The file
+    is the same; ``on_stop`` returns when it is complete. The helper runs in a session of
+    its own (Ctrl-C at the terminal does not reach it) and, if the recording process dies,
+    still writes every block it received. Without ``background`` (paced, live sessions),
+    each block is on disk when ``on_step`` returns.
+    """
+
+    #: rows gathered before a block is made when nothing asks for an earlier flush
+    BLOCK = 512
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
-                 flush_every: int = 1, keep: bool = True):
+                 flush_every: int = 1, keep: bool = True, background: bool = False):
         self.path = path
         self.keep = keep  # False: the file only (a long live session's memory stays flat)
         self.columns = columns
-        self.flush_every = flush_every
-        self.data: dict[str, list[float]] = {"time": [], **{c: [] for c in columns}}
+        self.flush_every = max(1, int(flush_every))
+        self.background = background
         self._file = None
-        self._ports = None
+        self._writer: subprocess.Popen | None = None
+        self._units: list = []  # the recorded units, in first-use order
+        self._picks: list[tuple[int, np.ndarray]] = []  # (unit position, output indices)
+        self._rows: list[tuple] = []  # (t, outputs of unit 0, outputs of unit 1, ...)
+        self._blocks: list[np.ndarray] = []  # kept blocks, n x (1 + len(columns))
+        self._lists: dict[str, list[float]] | None = None
 
     def on_start(self, master: Master) -> None:
-        self._ports = []
-        for ref in self.columns.values():
+        units, picks = [], {}
+        for j, ref in enumerate(self.columns.values()):
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
-            self._ports.append((unit, unit.OUTPUTS.index(var)))
+            if unit not in units:
+                units.append(unit)
+            picks.setdefault(units.index(unit), []).append((j + 1, unit.OUTPUTS.index(var)))
+        self._units = units
+        self._picks = [(u, np.array([c for c, _ in p]), np.array([i for _, i in p]))
+                       for u, p in picks.items()]
+        self._rows, self._blocks, self._lists = [], [], None
+        self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
             csv.writer(self._file).writerow(["time", *self.columns])
             self._file.flush()
+            if self.background:
+                self._start_writer()
+
+    def _start_writer(self) -> None:
+        try:
+            self._writer = subprocess.Popen(
+                [sys.executable, "-I", csvblocks.__file__, str(self.path),
+                 str(1 + len(self.columns))],
+                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                start_new_session=True)
+        except OSError:  # no helper: the text is made here
+            return
+        self._file.close()
+        self._file = None
 
     def on_step(self, master: Master, k: int, t: float) -> None:
-        row = [u.outputs[i] for u, i in self._ports]
+        rows = self._rows
+        rows.append((t, *[u.outputs[:] for u in self._units]))
+        if len(rows) >= self._every:
+            self._flush()
+
+    def _flush(self) -> None:
+        """The gathered rows as one block: to the file (flushed), and kept if asked."""
+        rows = self._rows
+        if not rows:
+            return
+        self._rows = []
+        block = np.empty((len(rows), 1 + len(self.columns)))
+        block[:, 0] = [r[0] for r in rows]
+        for u, cols, idx in self._picks:
+            block[:, cols] = np.array([r[u + 1] for r in rows], dtype=float)[:, idx]
+        if self._writer is not None:
+            data = block.tobytes()
+            try:
+                self._writer.stdin.write(len(data).to_bytes(8, "little") + data)
+                self._writer.stdin.flush()
+            except OSError:
+                self._end_writer()  # raises with the helper's message
+        elif self._file is not None:
+            self._file.write(format_rows(block))
+            self._file.flush()
         if self.keep:
-            self.data["time"].append(t)
-            for name, v in zip(self.columns, row, strict=True):
-                self.data[name].append(v)
-        f = self._file
-        if f is not None:
-            # numbers only (repr round-trips floats exactly): no quoting needed
-            f.write(repr(t) + "," + ",".join(map(repr, row)) + "\n")
-            if k % self.flush_every == 0:
-                f.flush()
+            self._blocks.append(block)
+            self._lists = None
+
+    def _end_writer(self) -> None:
+        """Close the helper's input and wait until it has written everything."""
+        w, self._writer = self._writer, None
+        try:
+            w.stdin.close()
+        except OSError:
+            pass
+        err = w.stderr.read().decode("utf-8", "replace").strip()
+        if w.wait() != 0:
+            raise OSError(f"{self.path}: writing failed: "
+                          f"{err.splitlines()[-1] if err else f'exit {w.returncode}'}")
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The recorded columns (``time`` first) as float64 arrays (empty with keep=False)."""
+        self._flush()
+        n = 1 + len(self.columns)
+        table = np.concatenate(self._blocks) if self._blocks else np.empty((0, n))
+        return {name: table[:, j] for j, name in enumerate(("time", *self.columns))}
+
+    @property
+    def data(self) -> dict[str, list[float]]:
+        """The recorded columns as lists of floats."""
+        if self._lists is None or self._rows:
+            self._lists = {k: v.tolist() for k, v in self.arrays.items()}
+        return self._lists
 
     def on_stop(self, master: Master, result: RunResult) -> None:
-        if self._file is not None:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            self._file = None
+        try:
+            self._flush()
+        finally:
+            if self._writer is not None:
+                self._end_writer()
+            if self._file is not None:
+                self._file.flush()
+                os.fsync(self._file.fileno())
+                self._file.close()
+                self._file = None
 
 
 class Progress(Observer):
@@ -110,44 +213,49 @@ class Progress(Observer):
 
 def _last_violation(times, ok) -> float | None:
     """First time from which ok holds to the end (None if it fails at the end)."""
-    if not times or not ok[-1]:
+    ok = np.asarray(ok, dtype=bool)
+    if not len(times) or not ok[-1]:
         return None
-    t = times[0]
-    for ti, good in zip(times, ok, strict=True):
-        if not good:
-            t = None
-        elif t is None:
-            t = ti
-    return t
+    bad = np.flatnonzero(~ok)
+    return float(times[bad[-1] + 1 if bad.size else 0])
+
+
+def _max(a) -> float | None:
+    return float(np.max(a)) if len(a) else None
 
 
 def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResult) -> dict:
-    """Settle time, final error, peaks, time in saturation, the proof's phases."""
-    t = data["time"]
+    """Settle time, final error, peaks, time in saturation, the proof's phases.
+
+    ``data``: the recorded columns (lists or arrays). Computed with numpy over whole
+    columns; the distances with ``math.dist`` and the yaw error with ``math.remainder``,
+    mapped over the columns, so that every figure is the float that a row-by-row
+    evaluation gives."""
+    d = {k: np.asarray(v, dtype=float) for k, v in data.items()}
+    t = d["time"]
     T = float(scenario.simulation.T)
     exp = scenario.expect
     tol = exp.tolerance if exp else 0.02
     psi_tol = exp.psi_tolerance if exp else 0.01
     n = len(t)
-    err = [math.dist((data["x"][i], data["y"][i], data["z"][i]),
-                     (data["x_ref"][i], data["y_ref"][i], data["z_ref"][i])) for i in range(n)]
-    herr = [math.dist((data["x"][i], data["y"][i]), (data["x_ref"][i], data["y_ref"][i]))
-            for i in range(n)]
-    psi_err = [abs(math.remainder(data["psi"][i] - data["psi_ref"][i], 2 * math.pi))
-               for i in range(n)]
+    x, y, z, xr, yr, zr = (d[k].tolist() for k in ("x", "y", "z", "x_ref", "y_ref", "z_ref"))
+    pos, ref = zip(x, y, z, strict=True), zip(xr, yr, zr, strict=True)
+    err = np.fromiter(map(math.dist, pos, ref), float, n)
+    hpos, href = zip(x, y, strict=True), zip(xr, yr, strict=True)
+    herr = np.fromiter(map(math.dist, hpos, href), float, n)
+    psi_err = np.abs(np.fromiter(map(math.remainder, (d["psi"] - d["psi_ref"]).tolist(),
+                                     itertools.repeat(2 * math.pi, n)), float, n))
     z_tol = exp.z_tolerance if exp else None
     if z_tol is None:
-        settled = [err[i] <= tol and psi_err[i] <= psi_tol for i in range(n)]
+        settled = (err <= tol) & (psi_err <= psi_tol)
     else:  # horizontal within tol, altitude within its own band
-        settled = [herr[i] <= tol and abs(data["z"][i] - data["z_ref"][i]) <= z_tol
-                   and psi_err[i] <= psi_tol for i in range(n)]
+        settled = (herr <= tol) & (np.abs(d["z"] - d["z_ref"]) <= z_tol) & (psi_err <= psi_tol)
     c = scenario.controller
 
     def peak(name):
-        return max((abs(v) for v in data[name]), default=None)
+        return _max(np.abs(d[name]))
 
     after = exp.tracking_after if exp else 0.0
-    tracking = [herr[i] for i in range(n) if t[i] >= after]
     return {
         "scenario": scenario.name,
         "status": result.status,
@@ -157,20 +265,36 @@ def summarize(data: dict[str, list[float]], scenario: Scenario, result: RunResul
         "step": T,
         "settle_time": _last_violation(t, settled),
         "settle_tolerance": {"position": tol, "psi": psi_tol, "z": z_tol},
-        "final_error": err[-1] if n else None,
-        "final_psi_error": psi_err[-1] if n else None,
-        "max_tracking_error": max(tracking, default=None),
+        "final_error": float(err[-1]) if n else None,
+        "final_psi_error": float(psi_err[-1]) if n else None,
+        "max_tracking_error": _max(herr[t >= after]),
         "tracking_after": after,
         "peak": {"theta": peak("theta"), "phi": peak("phi"), "psi": peak("psi"),
                  "tau_theta": peak("tau_theta"), "tau_phi": peak("tau_phi"),
                  "tau_psi": peak("tau_psi"), "u": peak("u"),
-                 "min_z": min(data["z"], default=None), "max_z": max(data["z"], default=None)},
+                 "min_z": float(np.min(d["z"])) if n else None, "max_z": _max(d["z"])},
         # saturation, saturation_time, proof_phases (cosim/proof.py)
-        **proof.analyse(data, {"theta": c.gains().M_theta, "phi": c.gains().M_phi}, c.g, T),
+        **proof.analyse(d, {"theta": c.gains().M_theta, "phi": c.gains().M_phi}, c.g, T),
         "wall_time": result.wall_time,
         "realtime_factor": result.realtime_factor,
         "deadline_misses": result.deadline_misses,
     }
+
+
+def summary_json(summary: dict) -> str:
+    """summary.json's text: strict JSON, a quantity that the run has no value for (NaN or
+    infinite, e.g. an input of a declared system that nothing computes) written as null."""
+
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(summary), indent=2, allow_nan=False) + "\n"
 
 
 @dataclass
@@ -194,7 +318,7 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     declared = bool(scenario.connections)
     columns = record_columns(units, connections, declared, COLUMNS)
     recorder = Recorder(out / "results.csv" if out else None, columns=columns,
-                        flush_every=1 if realtime else 50)
+                        flush_every=1 if realtime else 50, background=not realtime)
     obs: list[Observer] = [recorder, *(observers or [])]
     summary_recorder = None
     if declared:  # what the summary reads, where the declared system has it (memory only)
@@ -209,15 +333,16 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         obs.append(Progress(n, float(T), enabled=progress))
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
-    data = recorder.data
+    data = recorder.arrays
     if summary_recorder is not None:  # absent quantities are NaN in the summary
         n_rows = len(data["time"])
-        data = {**{k: [math.nan] * n_rows for k in COLUMNS}, **summary_recorder.data, **data}
+        data = {**{k: np.full(n_rows, math.nan) for k in COLUMNS}, **summary_recorder.arrays,
+                **data}
     summary = summarize(data, scenario, result)
     files = []
     if out is not None:
         files.append(out / "results.csv")
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out / "summary.json").write_text(summary_json(summary))
         files.append(out / "summary.json")
         if figures and not declared:  # fig4 and fig5 plot the built-in loop's columns
             from .plots import write_figures
@@ -225,5 +350,6 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
             c = scenario.controller
             files += write_figures(out / "results.csv", out,
                                    title=f"{scenario.name}: {result.status}",
-                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1})
+                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1},
+                                   results=recorder.arrays)
     return RunOutput(result, summary, recorder.data, files)
