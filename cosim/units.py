@@ -48,74 +48,28 @@ class PlantUnit:
         self._in_vrs = resolve(self.INPUTS)
         self._out_vrs = resolve(self.OUTPUTS)
         self.plant: Plant | None = None
-        self._direct = None
+        self._exchange = None
 
     def setup(self, t0: float) -> None:
         try:
             self.plant = Plant(self.params, fmu=self.fmu, instance_name=self.name,
                                start_time=t0)
-            self._set, self._get = self.plant.io(self._in_vrs, self._out_vrs)
-            self.outputs[:] = self._get()
+            _, get = self.plant.io(self._in_vrs, self._out_vrs)
+            self.outputs[:] = get()
+            self._exchange = self.plant.exchanger(self._in_vrs, self._out_vrs)
         except PlantError as e:
             raise UnitFailure(self.name, t0, str(e), _variable_in(e)) from e
-        self._direct = _direct_calls(self.plant, self._in_vrs, self._out_vrs)
 
     def do_step(self, k: int, t: float, h: float) -> None:
-        p = self.plant
-        d = self._direct
-        if d is not None:
-            # the three FMI calls straight to the FMU's functions (see _direct_calls);
-            # a status above fmi2Warning is an error with the FMU's own messages
-            set_real, do_step, get_real, c, s_vr, s_val, ns, g_vr, g_val, ng = d
-            n = len(p.messages)
-            s_val[:] = self.inputs
-            if set_real(c, s_vr, ns, s_val) > 1:
-                self._fail(t, "fmi2SetReal", n)
-            if do_step(c, p.time, t + h - p.time, 1) > 1:
-                self._fail(t, "fmi2DoStep", n)
-            p.time = t + h
-            if get_real(c, g_vr, ng, g_val) > 1:
-                self._fail(t, "fmi2GetReal", n)
-            self.outputs[:] = g_val[:]
-            return
         try:
-            self._set(self.inputs)
-            p.step_to(t + h)
-            self.outputs[:] = self._get()
+            self.outputs[:] = self._exchange(self.inputs, t + h)
         except PlantError as e:
             raise UnitFailure(self.name, t, str(e), _variable_in(e)) from e
-
-    def _fail(self, t: float, function: str, n: int):
-        e = PlantError(function, self.plant.messages[n:])
-        raise UnitFailure(self.name, t, str(e), _variable_in(e)) from e
 
     def terminate(self) -> None:
         if self.plant is not None:
             self.plant.close()
             self.plant = None
-
-
-def _direct_calls(plant: Plant, in_vrs: Sequence[int], out_vrs: Sequence[int]):
-    """(fmi2SetReal, fmi2DoStep, fmi2GetReal, component, input refs, input values, count,
-    output refs, output values, count) for a step without the wrappers around each FMI
-    call (3 to 5 Python calls each in the Plant handle and fmpy: a third of a step's
-    cost around the FMU), over fmpy's loaded functions of the instance; None, if the
-    instance does not expose them (the wrapped calls are used then). The calls, their
-    arguments and the state they leave (``plant.time``) are those of ``Plant.io`` and
-    ``Plant.step_to``."""
-    slave = getattr(plant, "_slave", None)
-    try:
-        from fmpy.fmi2 import fmi2Real, fmi2ValueReference
-
-        dll, c = slave.dll, slave.component
-        fns = dll.fmi2SetReal, dll.fmi2DoStep, dll.fmi2GetReal
-    except (AttributeError, ImportError):
-        return None
-    if any(getattr(f, "argtypes", None) is None for f in fns):  # prototypes not set
-        return None
-    ns, ng = len(in_vrs), len(out_vrs)
-    return (*fns, c, (fmi2ValueReference * ns)(*in_vrs), (fmi2Real * ns)(), ns,
-            (fmi2ValueReference * ng)(*out_vrs), (fmi2Real * ng)(), ng)
 
 
 def _variable_in(err) -> str | None:

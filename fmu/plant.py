@@ -175,6 +175,36 @@ class Plant:
 
         return setter, getter
 
+    def exchanger(self, set_vrs: Sequence[int], get_vrs: Sequence[int]):
+        """``exchange(values, t_next) -> outputs``: one communication step for a hot loop,
+        the same three FMI calls as ``io``'s setter, :meth:`step_to` and ``io``'s getter
+        (fmi2SetReal, fmi2DoStep, fmi2GetReal), made straight on the FMU's loaded
+        functions over prebuilt arrays: fmpy's wrappers cost a third of a step's time
+        around the FMU. A status above fmi2Warning raises PlantError with the FMU's
+        messages, as every call of this class does."""
+        from fmpy.fmi2 import fmi2Real, fmi2ValueReference
+
+        ns, ng = len(set_vrs), len(get_vrs)
+        s_vr, s_val = (fmi2ValueReference * ns)(*set_vrs), (fmi2Real * ns)()
+        g_vr, g_val = (fmi2ValueReference * ng)(*get_vrs), (fmi2Real * ng)()
+        dll, c = self._slave.dll, self._slave.component
+        set_real, do_step, get_real = dll.fmi2SetReal, dll.fmi2DoStep, dll.fmi2GetReal
+        messages = self.messages
+
+        def exchange(values, t_next):
+            n = len(messages)
+            s_val[:] = values
+            if set_real(c, s_vr, ns, s_val) > 1:
+                raise PlantError("fmi2SetReal", messages[n:])
+            if do_step(c, self.time, t_next - self.time, 1) > 1:
+                raise PlantError("fmi2DoStep", messages[n:])
+            self.time = t_next
+            if get_real(c, g_vr, ng, g_val) > 1:
+                raise PlantError("fmi2GetReal", messages[n:])
+            return g_val[:]
+
+        return exchange
+
     def set_inputs(self, motors: Sequence[float]) -> None:
         """Set the four motor speed commands w1_cmd..w4_cmd [rad/s]."""
         self._call("fmi2SetReal", self._slave.setReal, self._motor_vrs, list(motors))
