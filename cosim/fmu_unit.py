@@ -11,9 +11,7 @@ from __future__ import annotations
 import collections
 import hashlib
 import os
-import shutil
 import sys
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -169,7 +167,6 @@ class FmuUnit:
         raise UnitFailure(self.name, t, f"{what} failed: {detail}") from e
 
     def setup(self, t0: float) -> None:
-        from fmpy import extract
         from fmpy.fmi2 import (
             FMU2Slave,
             calloc,
@@ -184,19 +181,11 @@ class FmuUnit:
             free,
         )
 
-        from quadcosim.fmu.build import cache_dir
+        from quadcosim.fmu.plant import unpacked
 
         md = self.md
         try:
-            target = cache_dir() / "unpacked-units" / f"{self.path.stem}-{_content_key(self.path)}"
-            if not (target / "modelDescription.xml").exists():  # unpack once, atomically
-                target.parent.mkdir(parents=True, exist_ok=True)
-                tmp = tempfile.mkdtemp(dir=target.parent, prefix=".unpack-")
-                extract(str(self.path), unzipdir=tmp)
-                try:
-                    os.replace(tmp, target)
-                except OSError:  # another process got there first
-                    shutil.rmtree(tmp, ignore_errors=True)
+            target = unpacked(self.path, key=_content_key(self.path))
             self._slave = FMU2Slave(guid=md.guid, unzipDirectory=str(target),
                                     modelIdentifier=md.coSimulation.modelIdentifier,
                                     instanceName=self.name)

@@ -38,11 +38,15 @@ class PlantError(RuntimeError):
         super().__init__(f"{function} failed: {detail}")
 
 
-def unpacked(fmu: str | os.PathLike) -> Path:
-    """Extract an FMU once into the cache (keyed by file name), atomically."""
+def unpacked(fmu: str | os.PathLike, key: str | None = None) -> Path:
+    """Extract an FMU once into the cache, atomically (safe when processes race), keyed by
+    its file name and ``key`` (without one, the file's size and time, unless the file is
+    a hash-named one of the cache)."""
     fmu = Path(fmu).absolute()
     target = cache_dir() / "unpacked" / fmu.stem
-    if fmu.parent != cache_dir():  # not a hash-named cache file: key by content too
+    if key is not None:
+        target = target.with_name(f"{fmu.stem}-{key}")
+    elif fmu.parent != cache_dir():  # not a hash-named cache file: key by content too
         st = fmu.stat()
         target = target.with_name(f"{fmu.stem}-{st.st_size}-{st.st_mtime_ns}")
     if not (target / "modelDescription.xml").exists():
