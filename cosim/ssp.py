@@ -330,10 +330,9 @@ def run_ssp(path: str | Path, out_dir: str | Path | None, *, stop_time: float | 
             realtime: float | None = None, progress: bool | None = None):
     """Run an SSP archive with the master; results.csv (the pose of a component named
     plant, and every connected value as "component.variable") and summary.json."""
-    import json
-
     from .master import Master
-    from .run import Progress, Recorder
+    from .run import Progress, Recorder, summary_json
+    from .scenario import MAX_STEPS
     from .system import record_columns
 
     s = load_ssp(path)
@@ -343,6 +342,9 @@ def run_ssp(path: str | Path, out_dir: str | Path | None, *, stop_time: float | 
         if n < 1:
             raise SspError(f"{path}: the stop time {stop:g} s is not after the start time "
                            f"{s.start_time:g} s")
+        if n > MAX_STEPS:
+            raise SspError(f"{path}: {stop - s.start_time:g} s is {n:.3g} steps of "
+                           f"{float(s.step):g} s; at most {MAX_STEPS:,} steps in one run")
         out = Path(out_dir) if out_dir is not None else None
         columns = record_columns(s.units, s.connections, True, {})
         recorder = Recorder(out / "results.csv" if out else None, columns=columns,
@@ -360,6 +362,6 @@ def run_ssp(path: str | Path, out_dir: str | Path | None, *, stop_time: float | 
                "wall_time": result.wall_time, "realtime_factor": result.realtime_factor}
     files = []
     if out is not None:
-        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        (out / "summary.json").write_text(summary_json(summary))
         files = [out / "results.csv", out / "summary.json"]
     return result, summary, recorder.data, files

@@ -48,22 +48,21 @@ class PlantUnit:
         self._in_vrs = resolve(self.INPUTS)
         self._out_vrs = resolve(self.OUTPUTS)
         self.plant: Plant | None = None
+        self._exchange = None
 
     def setup(self, t0: float) -> None:
         try:
             self.plant = Plant(self.params, fmu=self.fmu, instance_name=self.name,
                                start_time=t0)
-            self._set, self._get = self.plant.io(self._in_vrs, self._out_vrs)
-            self.outputs[:] = self._get()
+            _, get = self.plant.io(self._in_vrs, self._out_vrs)
+            self.outputs[:] = get()
+            self._exchange = self.plant.exchanger(self._in_vrs, self._out_vrs)
         except PlantError as e:
             raise UnitFailure(self.name, t0, str(e), _variable_in(e)) from e
 
     def do_step(self, k: int, t: float, h: float) -> None:
-        p = self.plant
         try:
-            self._set(self.inputs)
-            p.step_to(t + h)
-            self.outputs[:] = self._get()
+            self.outputs[:] = self._exchange(self.inputs, t + h)
         except PlantError as e:
             raise UnitFailure(self.name, t, str(e), _variable_in(e)) from e
 

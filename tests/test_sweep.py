@@ -183,7 +183,7 @@ def test_values_reach_the_scenario_exactly(v):
     ('scenario = "{base}"\n[axes]\n"initial.x" = {{ linspace = [0.0, 1.0, 30000000] }}\n',
      "30,000,000 runs planned"),
     ('scenario = "nowhere.toml"\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
-     "cannot read"),
+     "nowhere.toml: no such file"),
     ('scenario = "{base}"\n[axes]\n', "axes"),
     ('scenario = "{base}"\nsamplez = 3\n[axes]\n"plant.mass" = {{ values = [0.5] }}\n',
      "unknown key 'samplez'"),
@@ -208,7 +208,13 @@ def test_more_bad_input_is_one_line(tmp_path, fmu_path):
     (tmp_path / "latin1.toml").write_bytes("name = 'caf\xe9'\n".encode("latin-1"))
     spec = write_spec(tmp_path, 'scenario = "latin1.toml"\n[axes]\n'
                       '"plant.mass" = {{ values = [0.5] }}\n')
-    with pytest.raises(SpecError, match="is not UTF-8 text"):
+    with pytest.raises(SpecError, match="latin1.toml: not UTF-8 text"):
+        load_spec(spec)
+    # the base is read within a scenario file's bounds (/dev/zero would fill the memory)
+    (tmp_path / "huge.toml").write_text("# padding\n" * 200_000)
+    spec = write_spec(tmp_path, 'scenario = "huge.toml"\n[axes]\n'
+                      '"plant.mass" = {{ values = [0.5] }}\n', name="huge-spec.toml")
+    with pytest.raises(SpecError, match="huge.toml: larger than 1,048,576 bytes"):
         load_spec(spec)
     grid = write_spec(tmp_path, 'scenario = "{base}"\n[axes]\n'
                       '"plant.mass" = {{ values = [0.5] }}\n', name="grid.toml")
@@ -606,3 +612,132 @@ samples = 4
                       for r in rows)
     pushed = [e for _, e in by_force]
     assert pushed == sorted(pushed) and pushed[0] > 0.1
+
+
+def test_the_run_key_hashes_the_code_that_computes_a_run_and_no_other():
+    """The key's code digest covers the run's code (the co-simulation, the plant handle,
+    the worker's metrics) and not the planning, backends, store, report or figures: a
+    change to those keeps the runs already done."""
+    import hashlib
+
+    from quadcosim import __version__
+    from quadcosim.cosim import sweep as sw
+
+    pkg = ROOT
+    expected = {pkg / "fmu" / "plant.py", pkg / "cosim" / "run.py",
+                pkg / "cosim" / "controller.py", pkg / "cosim" / "units.py",
+                pkg / "cosim" / "master.py", pkg / "cosim" / "scenario.py",
+                pkg / "cosim" / "sweep" / "worker.py"}
+    files = {f.resolve() for f in sw.spec.run_files()}
+    assert expected <= files
+    for name in ("plots.py", "analysis.py", "sweep/report.py", "sweep/store.py",
+                 "sweep/backends.py", "sweep/spec.py", "sweep/__init__.py"):
+        assert pkg / "cosim" / name not in files, name
+    h = hashlib.sha256(__version__.encode())
+    for name in sw.RUN_MODULES:
+        rel = name.removeprefix("quadcosim.").split(".")
+        h.update(name.encode() + b"\0" + (pkg.joinpath(*rel[:-1]) / f"{rel[-1]}.py").read_bytes())
+    assert sw.code_digest() == h.hexdigest()
+
+
+def test_raising_samples_keeps_every_earlier_draw_of_every_kind(tmp_path, fmu_path):
+    """Each axis draws its samples from one stream in one call: the first n draws do not
+    depend on how many follow (odd counts too: integers come two from one 64-bit word)."""
+    text = """
+scenario = "{base}"
+seed = 3
+samples = {n}
+[axes]
+"initial.x" = {{ uniform = [-1.0, 1.0] }}
+"initial.y" = {{ normal = [0.0, 0.2] }}
+"sensor.seed" = {{ integers = [0, 7] }}
+"plant.mass" = {{ values = [0.5, 0.55] }}
+"""
+    few = load_spec(write_spec(tmp_path, text, name="few.toml", n=7))
+    many = load_spec(write_spec(tmp_path, text, name="many.toml", n=1001))
+    for g in range(2):  # each grid point sees the same first 7 samples
+        a = few.runs[7 * g:7 * g + 7]
+        b = many.runs[1001 * g:1001 * g + 7]
+        assert [(r.key, r.values) for r in a] == [(r.key, r.values) for r in b]
+    assert len({r.values["sensor.seed"] for r in many.runs}) == 8  # every integer drawn
+
+
+SHORT = """
+name = "short"
+scenario = "{base}"
+seed = 9
+samples = 48
+
+[set]
+"simulation.stop_time" = 1.0
+
+[axes]
+"initial.x" = {{ uniform = [-0.5, 0.5] }}
+"sensor.noise_angle" = {{ uniform = [0.0, 0.001] }}
+"sensor.seed" = {{ integers = [0, 1000] }}
+"""
+
+
+def test_dask_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fmu_path,
+                                                                    monkeypatch):
+    """Once a run's time is known the Dask tasks carry several runs; a worker killed with
+    chunks in flight loses nothing: every run once, the local pool's table."""
+    from distributed import Client
+
+    from quadcosim.cosim.sweep import backends
+
+    sweep = load_spec(write_spec(tmp_path, SHORT))
+    run_sweep(sweep, tmp_path / "local", workers=2, progress=False, figures=False)
+    sizes = []
+    real = backends.chunk_size
+
+    def recorded(*args):
+        sizes.append(real(*args))
+        return sizes[-1]
+
+    monkeypatch.setattr(backends, "chunk_size", recorded)
+    killed = []
+    with _cluster() as cluster, Client(cluster.scheduler_address) as client:
+        pids = list(client.run(os.getpid).values())
+
+        def kill_one(rec):
+            if len(sizes) > 2 and max(sizes) > 1 and not killed:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+
+        out = run_sweep(sweep, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                        progress=False, figures=False, on_result=kill_one)
+    assert max(sizes) > 1 and killed
+    assert out.executed == 48
+    assert sorted(jsonl_keys(tmp_path / "dask")) == sorted(r.key for r in sweep.runs)
+    same_table(tmp_path / "local", tmp_path / "dask")
+
+
+def test_the_chunk_size_follows_the_run_time():
+    from quadcosim.cosim.sweep.backends import TASK_SECONDS, chunk_size
+
+    assert chunk_size(TASK_SECONDS / 10, 10_000, 2) == 10  # about TASK_SECONDS a task
+    assert chunk_size(TASK_SECONDS * 3, 10_000, 2) == 1  # long runs: one a task
+    assert chunk_size(TASK_SECONDS / 1000, 80, 2) == 10  # the tail spreads over workers
+    assert chunk_size(0.0, 3, 4) == 1
+
+
+def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch):
+    from quadcosim.cosim.sweep import store, write_table
+
+    sweep, folder, out = small
+    monkeypatch.setattr(store, "BATCH_ROWS", 5)  # 12 rows: batches of 5, 5, 2
+    write_table(sweep, out.rows, tmp_path)
+    same_table(folder, tmp_path)
+    assert pq.ParquetFile(tmp_path / "runs.parquet").metadata.num_row_groups == 3
+
+
+def test_the_run_and_sweep_modules_load_no_heavy_library():
+    """matplotlib, Dask, pyarrow, python-control, tqdm: loaded where used, not on import
+    (`quadcosim run` and `verify` start fast)."""
+    code = ("import sys, quadcosim.cli, quadcosim.cosim.run, quadcosim.cosim.sweep; "
+            "print(sorted(m for m in ('matplotlib', 'distributed', 'dask', 'pyarrow', "
+            "'control', 'tqdm', 'scipy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"

@@ -1,0 +1,214 @@
+"""Where a sweep's runs run: a local process pool, or a dask.distributed cluster."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import statistics
+from collections.abc import Callable
+from pathlib import Path
+
+from .spec import Run, SpecError
+from .worker import (
+    WorkerMismatch,
+    _error_metrics,
+    _pool_execute,
+    _pool_init,
+    execute,
+    execute_chunk,
+)
+
+#: A worker process that dies while running a run: this many attempts, then an error row.
+MAX_ATTEMPTS = 3
+#: How long to try to reach a Dask scheduler [s].
+CONNECT_TIMEOUT = 10
+
+
+Done = Callable[[Run, dict], None]
+
+
+def local_workers(workers: int | None = None) -> int:
+    """The local pool's size: as asked, else one process per core."""
+    return workers or os.cpu_count() or 1
+
+
+def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
+               log: Callable[[str], None]) -> None:
+    """A process pool on this machine. A pool whose worker died is replaced and the runs
+    it held are retried after the others, each on its own (nothing else in flight), so
+    that a run which kills its worker is the only one blamed: MAX_ATTEMPTS deaths and it
+    is an error row."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    queue = list(reversed(runs))  # pop() from the end: run order
+    attempts: dict[str, int] = {}
+    ctx = _mp_context()
+    while queue:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
+                                   initargs=(context,))
+        inflight: dict = {}
+        broken = False
+        try:
+            while queue or inflight:
+                while queue and len(inflight) < 2 * workers and not broken:
+                    if attempts.get(queue[-1].key) and inflight:
+                        break  # a suspect runs alone
+                    run = queue.pop()
+                    try:
+                        inflight[pool.submit(_pool_execute, run.overrides)] = run
+                    except BrokenProcessPool:
+                        queue.append(run)
+                        broken = True
+                if not inflight:
+                    break
+                finished, _ = wait(inflight, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    run = inflight.pop(fut)
+                    try:
+                        result = fut.result()
+                    except WorkerMismatch as e:
+                        raise SpecError([str(e)]) from None
+                    except BrokenProcessPool:
+                        broken = True
+                        attempts[run.key] = attempts.get(run.key, 0) + 1
+                        if attempts[run.key] >= MAX_ATTEMPTS:
+                            done(run, {"metrics": _error_metrics(
+                                f"its worker process died {MAX_ATTEMPTS} times while "
+                                "running it"), "wall_time": None, "pid": None,
+                                "retry": True})
+                        else:
+                            queue.insert(0, run)  # after the others
+                        continue
+                    done(run, result)
+                if broken and not inflight:
+                    break
+        except BaseException:
+            _stop_pool(pool)
+            raise
+        if broken:
+            log("a worker process died; retrying its runs in a new pool")
+        pool.shutdown(wait=True)
+
+
+def _mp_context():
+    """Workers forked from a server process that has imported the co-simulation once
+    (POSIX), else spawned; never forked from this process, whose threads (the progress
+    bar's) a fork would copy mid-flight."""
+    import multiprocessing
+    import threading
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["quadcosim.cosim.sweep.worker", "quadcosim.cosim.run",
+                                "quadcosim.cosim.verify"])
+    if threading.current_thread() is threading.main_thread():
+        # the server and the workers it forks start with Ctrl-C ignored (an ignored signal
+        # stays ignored across exec): the terminal's SIGINT is the sweep's to handle
+        from multiprocessing import forkserver
+
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            forkserver.ensure_running()
+        finally:
+            signal.signal(signal.SIGINT, previous)
+    return ctx
+
+
+def _stop_pool(pool) -> None:
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+
+
+def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
+              log: Callable[[str], None]) -> None:
+    """An existing dask.distributed cluster: the FMU and the base scenario go to every
+    worker once; a task carries a chunk of runs (:func:`chunk_size`: one run per task
+    until a run's time is known); the scheduler retries the tasks of a worker that dies,
+    and a chunk that it gives up on is run again one run per task."""
+    try:
+        from distributed import Client, as_completed
+        from distributed.scheduler import KilledWorker
+    except ImportError:
+        raise SpecError(["--scheduler needs dask.distributed: pip install "
+                         "'quadcosim[dask]'"]) from None
+    try:
+        client = Client(address, timeout=f"{CONNECT_TIMEOUT}s")
+    except (OSError, ValueError, TypeError) as e:
+        raise SpecError([f"--scheduler {address}: cannot connect within "
+                         f"{CONNECT_TIMEOUT} s: {e}"]) from None
+    with client:
+        shared = dict(context)
+        shared["fmu"] = Path(context["fmu"]).read_bytes()
+        ctx_future = client.scatter(shared, broadcast=True)
+        slots = max(1, sum(w.get("nthreads", 1) for w in
+                           client.scheduler_info().get("workers", {}).values()))
+        queue = list(reversed(runs))  # pop() from the end: run order
+        inflight: dict[str, tuple] = {}  # future key -> (future, runs)
+        pending = as_completed()
+        times: list[float] = []
+
+        def submit(chunk: list[Run]) -> None:
+            if len(chunk) == 1:
+                fut = client.submit(execute, chunk[0].overrides, ctx_future,
+                                    key=f"quadcosim-run-{chunk[0].key}", pure=False)
+            else:
+                fut = client.submit(execute_chunk, [r.overrides for r in chunk], ctx_future,
+                                    key=f"quadcosim-runs-{chunk[0].key}-{len(chunk)}",
+                                    pure=False)
+            inflight[fut.key] = (fut, chunk)
+            pending.add(fut)
+
+        def refill() -> None:
+            # first one run per task, to time a run; then chunks of about TASK_SECONDS of
+            # work (the scheduler's cost per task shared by the runs of a chunk), small
+            # enough that every worker has several tasks to take
+            while queue and len(inflight) < 2 * slots:
+                size = chunk_size(statistics.median(times), len(queue), slots) \
+                    if len(times) >= min(slots, len(runs)) else 1
+                submit([queue.pop() for _ in range(min(size, len(queue)))])
+
+        try:
+            refill()
+            for fut in pending:
+                _, chunk = inflight.pop(fut.key)
+                try:
+                    result = fut.result()
+                except KilledWorker as e:  # the scheduler gave up on it
+                    if len(chunk) > 1:  # blame only the run that kills its worker
+                        for run in chunk:
+                            submit([run])
+                        continue
+                    result = {"metrics": _error_metrics(f"its workers died while running it "
+                                                        f"({e})"),
+                              "wall_time": None, "pid": None, "retry": True}
+                except Exception as e:  # the cluster, not the run: stop, keep what is done
+                    raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
+                        from None
+                fut.release()
+                results = result if len(chunk) > 1 else [result]
+                for run, res in zip(chunk, results, strict=True):
+                    if res.get("wall_time") is not None:
+                        times.append(res["wall_time"])
+                    done(run, res)
+                refill()
+        except BaseException:
+            with contextlib.suppress(Exception):
+                client.cancel([f for f, _ in inflight.values()], force=True)
+            raise
+
+
+#: A Dask task carries about this much work [s] once a run's time is known.
+TASK_SECONDS = 0.5
+
+
+def chunk_size(run_seconds: float, remaining: int, slots: int) -> int:
+    """Runs per Dask task: about TASK_SECONDS of work, at most a quarter of the remaining
+    runs per worker thread (so that the last tasks spread over the workers), at least 1."""
+    by_time = int(TASK_SECONDS / max(run_seconds, 1e-6))
+    return max(1, min(by_time, remaining // (4 * slots)))
