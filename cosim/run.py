@@ -20,12 +20,13 @@ from .master import Master, Observer, RunResult
 from .scenario import Scenario
 from .system import record_columns
 
-#: results.csv: column -> "unit.variable". SI units, the paper's frame (z up).
-#: u and tau_* are the controller's inputs of (24)-(26), (61), (66): thrust [N] and
-#: tau~ [rad/s^2]; thrust is what the plant's motors actually produce.
+#: results.csv: column -> "unit.variable" (an output, or else an input). SI units, the
+#: paper's frame (z up). The reference is what the controller was given (by the
+#: reference unit, or the vehicle). u and tau_* are the controller's inputs of (24)-(26),
+#: (61), (66): thrust [N] and tau~ [rad/s^2]; thrust is what the plant's motors produce.
 COLUMNS = {
     **{v: f"plant.{v}" for v in ("x", "y", "z", "psi", "theta", "phi")},
-    **{v: f"reference.{v}" for v in ("x_ref", "y_ref", "z_ref", "psi_ref")},
+    **{v: f"controller.{v}" for v in ("x_ref", "y_ref", "z_ref", "psi_ref")},
     **{v: f"controller.{v}" for v in ("u", "tau_psi", "tau_theta", "tau_phi")},
     **{f"w{i}": f"plant.w{i}" for i in range(1, 5)},
     **{f"w{i}_cmd": f"controller.w{i}_cmd" for i in range(1, 5)},
@@ -36,6 +37,13 @@ COLUMNS = {
     **{f"sat{i}_{a}": f"controller.sat{i}_{a}" for a in ("theta", "phi") for i in range(1, 5)},
     **{v: f"disturbance.{v}" for v in ("F_ext_x", "F_ext_y", "F_ext_z")},
 }
+
+
+#: results.csv's columns of a run with a vehicle, besides COLUMNS: armed (1 or 0), the
+#: flight mode and the landed state (their index in FlightMode and LandedState), the
+#: mission item flown (from 0).
+VEHICLE_COLUMNS = {v: f"vehicle.{v}" for v in ("armed", "flight_mode", "landed_state",
+                                               "mission_seq")}
 
 
 def format_rows(table: np.ndarray) -> str:
@@ -74,7 +82,7 @@ class Recorder(Observer):
         self.background = background
         self._file = None
         self._writer: subprocess.Popen | None = None
-        self._units: list = []  # the recorded units, in first-use order
+        self._units: list = []  # the recorded output (or input) lists, in first-use order
         self._picks: list[tuple[int, np.ndarray]] = []  # (unit position, output indices)
         self._rows: list[tuple] = []  # (t, outputs of unit 0, outputs of unit 1, ...)
         self._blocks: list[np.ndarray] = []  # kept blocks, n x (1 + len(columns))
@@ -85,9 +93,15 @@ class Recorder(Observer):
         for j, ref in enumerate(self.columns.values()):
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
-            if unit not in units:
-                units.append(unit)
-            picks.setdefault(units.index(unit), []).append((j + 1, unit.OUTPUTS.index(var)))
+            if var in unit.OUTPUTS:
+                values, i = unit.outputs, unit.OUTPUTS.index(var)
+            else:  # an input: what the unit was given at the point
+                values, i = unit.inputs, unit.INPUTS.index(var)
+            pos = next((n for n, v in enumerate(units) if v is values), None)
+            if pos is None:
+                pos = len(units)
+                units.append(values)
+            picks.setdefault(pos, []).append((j + 1, i))
         self._units = units
         self._picks = [(u, np.array([c for c, _ in p]), np.array([i for _, i in p]))
                        for u, p in picks.items()]
@@ -115,7 +129,7 @@ class Recorder(Observer):
 
     def on_step(self, master: Master, k: int, t: float) -> None:
         rows = self._rows
-        rows.append((t, *[u.outputs[:] for u in self._units]))
+        rows.append((t, *[values[:] for values in self._units]))
         if len(rows) >= self._every:
             self._flush()
 
@@ -317,15 +331,18 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         out.mkdir(parents=True, exist_ok=True)
     declared = bool(scenario.connections)
     columns = record_columns(units, connections, declared, COLUMNS)
+    if not declared and any(u.name == "vehicle" for u in units):
+        columns = {**columns, **VEHICLE_COLUMNS}
     recorder = Recorder(out / "results.csv" if out else None, columns=columns,
                         flush_every=1 if realtime else 50, background=not realtime)
     obs: list[Observer] = [recorder, *(observers or [])]
     summary_recorder = None
     if declared:  # what the summary reads, where the declared system has it (memory only)
         by_name = {u.name: u for u in units}
+        unit_of = {k: by_name.get(ref.partition(".")[0]) for k, ref in COLUMNS.items()}
         extra = {k: ref for k, ref in COLUMNS.items() if k not in columns
-                 and ref.partition(".")[2] in getattr(by_name.get(ref.partition(".")[0]),
-                                                     "OUTPUTS", ())}
+                 and ref.partition(".")[2] in (*getattr(unit_of[k], "OUTPUTS", ()),
+                                               *getattr(unit_of[k], "INPUTS", ()))}
         summary_recorder = Recorder(None, columns=extra)
         obs.append(summary_recorder)
     n = scenario.simulation.n_steps
@@ -339,6 +356,9 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         data = {**{k: np.full(n_rows, math.nan) for k in COLUMNS}, **summary_recorder.arrays,
                 **data}
     summary = summarize(data, scenario, result)
+    vehicle = master.by_name.get("vehicle")
+    if vehicle is not None:
+        summary["vehicle"] = vehicle.report()
     files = []
     if out is not None:
         files.append(out / "results.csv")

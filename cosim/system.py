@@ -19,7 +19,7 @@ from .master import ConnectionError_, Master
 from .units import POSE
 
 #: The built-in units, by name, in the order the master keeps them.
-BUILTIN = ("plant", "sensor", "reference", "disturbance", "controller")
+BUILTIN = ("plant", "sensor", "reference", "vehicle", "disturbance", "controller")
 
 
 class SystemError_(ValueError):
@@ -94,9 +94,10 @@ def _fmu_path(scenario, path: str) -> Path:
     return p if p.is_absolute() or base is None else base / p
 
 
-def build_system(scenario, fmu=None) -> System:
-    """The units and connections of a scenario (raises :class:`SystemError_`)."""
-    builtin_list, default_wiring = scenario.builtin_units(fmu=fmu)
+def build_system(scenario, fmu=None, vehicle: bool | None = None) -> System:
+    """The units and connections of a scenario (raises :class:`SystemError_`); with the
+    vehicle in place of the reference if ``vehicle`` (None: if the scenario has one)."""
+    builtin_list, default_wiring = scenario.builtin_units(fmu=fmu, vehicle=vehicle)
     builtin = {u.name: u for u in builtin_list}
     problems = []
     declared_units: dict[str, object] = {}

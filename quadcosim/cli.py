@@ -371,8 +371,8 @@ def _run(args: argparse.Namespace) -> int:
 
         from quadcosim.mavlink_bridge.bridge import MavlinkBridge
 
-        bridge = MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog",
-                               armed=True, take_reference=False)
+        # a scenario with a vehicle takes commands; without one, the run streams
+        bridge = MavlinkBridge(args.mavlink, tlog=Path(out) / f"{scenario.name}.tlog")
         observers.append(bridge)
     try:
         with _StopOnSignals() as stop:
@@ -392,6 +392,9 @@ def _run(args: argparse.Namespace) -> int:
     settle = s["settle_time"]
     print(f"  settle time {settle:.2f} s" if settle is not None else "  did not settle",
           f"| final error {s['final_error']:.3g} m" if s["final_error"] is not None else "")
+    for c in s.get("vehicle", {}).get("commands", []):
+        if not c["accepted"]:
+            print(f"  t = {c['t']:.2f} s: {c['command']} refused: {c['reason']}")
     for f in output.files:
         print(f"  wrote {f}")
     if stop.received:

@@ -166,10 +166,10 @@ def test_the_law_analysed_is_the_law_flown():
         ctl.setup(0.0)
         T = ctl.T
         # two samples so that (67) gives the rates exactly (constant-rate motion)
-        ctl.inputs[:] = [x - xd * T, y - yd * T, 1.0, 0.0, th - thd * T, ph - phd * T,
+        ctl.inputs[:13] = [x - xd * T, y - yd * T, 1.0, 0.0, th - thd * T, ph - phd * T,
                          0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         ctl.do_step(0, 0.0, T)
-        ctl.inputs[:] = [x, y, 1.0, 0.0, th, ph, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+        ctl.inputs[:13] = [x, y, 1.0, 0.0, th, ph, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
         ctl.do_step(1, T, T)
         out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
         assert out["tau_phi"] == pytest.approx(-K["roll"] @ [y, yd, ph, phd], abs=1e-9)

@@ -213,7 +213,7 @@ def test_commands_lag_the_samples_by_one_step():
     hover = ctl.outputs[:4]
     assert [d[f"w{j}_cmd"][0] for j in range(1, 5)] == hover  # initial data at t_0
     for k in range(n - 1):
-        ctl.inputs[:] = [*(d[v][k] for v in POSE), *ref(k * T)]
+        ctl.inputs[:13] = [*(d[v][k] for v in POSE), *ref(k * T)]
         ctl.do_step(k, k * T, T)
         recorded = [d[f"w{j}_cmd"][k + 1] for j in range(1, 5)]
         assert recorded == pytest.approx(ctl.outputs[:4], rel=1e-12), f"k = {k}"

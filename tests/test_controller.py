@@ -131,7 +131,7 @@ def _controller(**kw):
 
 
 def _sample(ctl, pose, ref=(0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0)):
-    ctl.inputs[:] = [*pose, *ref]
+    ctl.inputs[:13] = [*pose, *ref]  # the switches (armed, modes, manual) stay
     ctl.do_step(0, 0.0, 1 / 14)
     return dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
 
@@ -201,7 +201,7 @@ def test_saturation_levels_are_numbered_as_the_Ms_1_to_4():
     Ms = (2.0, 1.0, 0.2, 0.1)
     ctl = C.ControllerUnit(C.Gains(1.0, 1.0, 1.0, 1.0, Ms, Ms), C.Model(g=G), T=1 / 14)
     ctl.setup(0.0)
-    ctl.inputs[:] = [0.0, 0.5 * G, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    ctl.inputs[:13] = [0.0, 0.5 * G, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
     ctl.do_step(0, 0.0, 1 / 14)
     out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
     assert [out[f"sat{i}_phi"] for i in range(1, 5)] == [0.0, 0.0, 0.0, 1.0]

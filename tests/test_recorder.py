@@ -25,15 +25,19 @@ class RowWriter(Observer):
         self.path, self.columns = path, columns
 
     def on_start(self, master):
-        self.refs = [master.by_name[r.partition(".")[0]] for r in self.columns.values()]
-        self.idx = [u.OUTPUTS.index(r.partition(".")[2])
-                    for u, r in zip(self.refs, self.columns.values(), strict=True)]
+        units = [master.by_name[r.partition(".")[0]] for r in self.columns.values()]
+        self.refs, self.idx = [], []  # an output, or else an input (the reference's columns)
+        for u, r in zip(units, self.columns.values(), strict=True):
+            var = r.partition(".")[2]
+            out = var in u.OUTPUTS
+            self.refs.append(u.outputs if out else u.inputs)
+            self.idx.append(u.OUTPUTS.index(var) if out else u.INPUTS.index(var))
         self.f = open(self.path, "w", newline="")  # noqa: SIM115
         self.f.write(",".join(["time", *self.columns]) + "\r\n")
         self.rows = []
 
     def on_step(self, master, k, t):
-        row = [t] + [u.outputs[i] for u, i in zip(self.refs, self.idx, strict=True)]
+        row = [t] + [values[i] for values, i in zip(self.refs, self.idx, strict=True)]
         self.rows.append(row)
         self.f.write(",".join(repr(v) for v in row) + "\n")
 
