@@ -44,11 +44,13 @@ def _mission_start(b, p, _gi):
 
 
 def _reposition(b, p, global_int):
-    lat, lon, alt = p[4], p[5], p[6]
-    if global_int:
-        lat, lon = lat / 1e7, lon / 1e7
-    x, y, z = frames.paper_from_ned(*frames.ned_from_global(b.home, lat, lon, alt))
-    return "goto", {"x": x, "y": y, "z": z}
+    """DO_REPOSITION: param 4 the yaw [rad], params 5-7 where to go; each NaN (or, in
+    COMMAND_INT, INT32_MAX) keeps the vehicle's own: QGC's Pause sends all of them NaN,
+    Change Altitude only the altitude, Change Heading only the yaw."""
+    x, y, z = _global(b, p, global_int)
+    yaw = p[3]
+    return "goto", {"x": x, "y": y, "z": z, "psi": None if math.isnan(yaw) else
+                    frames.yaw_to_psi(math.remainder(yaw, 2 * math.pi))}
 
 
 def _global(b, p, global_int) -> tuple:

@@ -145,7 +145,12 @@ COMMAND_PARAMS = {
     C.MAV_CMD_NAV_LAND: {},
     C.MAV_CMD_DO_SET_MODE: {0: BYTE, 1: BYTE, 2: BYTE},
     C.MAV_CMD_MISSION_START: {0: Range(0, 65535, unset=True, integer=True)},
-    C.MAV_CMD_DO_REPOSITION: {4: LAT, 5: LON, 6: ALT},
+    # NaN: keep the current yaw, latitude, longitude, altitude (QGC's Pause, Change
+    # Altitude and Change Heading); yaw in rad
+    C.MAV_CMD_DO_REPOSITION: {3: Range(-2 * math.pi, 2 * math.pi, unset=True),
+                              4: Range(-90.0, 90.0, unset=True),
+                              5: Range(-180.0, 180.0, unset=True),
+                              6: Range(-1000.0, 10000.0, unset=True)},
     C.MAV_CMD_SET_MESSAGE_INTERVAL: {0: MSG_ID, 1: Range(-1, 3.6e9)},  # us; -1 off, 0 default
     C.MAV_CMD_REQUEST_MESSAGE: {0: MSG_ID},
     C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: {},
@@ -160,7 +165,7 @@ COMMAND_PARAMS = {
 }
 _LAT_E7_OR_UNSET = Range(-90e7, 2**31 - 1)  # INT32_MAX: not set (checked by the handler)
 _LON_E7_OR_UNSET = Range(-180e7, 2**31 - 1)
-GLOBAL_INT_PARAMS = {C.MAV_CMD_DO_REPOSITION: {4: LAT_E7, 5: LON_E7},
+GLOBAL_INT_PARAMS = {C.MAV_CMD_DO_REPOSITION: {4: _LAT_E7_OR_UNSET, 5: _LON_E7_OR_UNSET},
                      C.MAV_CMD_DO_ORBIT: {4: _LAT_E7_OR_UNSET, 5: _LON_E7_OR_UNSET},
                      C.MAV_CMD_DO_SET_HOME: {4: _LAT_E7_OR_UNSET, 5: _LON_E7_OR_UNSET}}
 GLOBAL_FRAMES = frozenset({C.MAV_FRAME_GLOBAL, C.MAV_FRAME_GLOBAL_RELATIVE_ALT,

@@ -285,9 +285,9 @@ def _setpoint_global(v, lat=None, lon=None, alt=0.6):
         la if lat is None else lat, lo if lon is None else lon, alt, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _reposition(v, lat=None, lon=None, alt=None):
+def _reposition(v, lat=None, lon=None, alt=None, yaw=NAN):
     la, lo = _home_e7(v)
-    return cmd(192, -1, 0, 0, NAN, la / 1e7 if lat is None else lat,
+    return cmd(192, -1, 0, 0, yaw, la / 1e7 if lat is None else lat,
                lo / 1e7 if lon is None else lon, v.bridge.home[2] + 0.6 if alt is None else alt)
 
 
@@ -309,12 +309,14 @@ CASES = {
     "DO_REPOSITION.param5": ([], lambda v, x: _reposition(v, lat=x), [INF, -INF] + HUGE, "ack"),
     "DO_REPOSITION.param6": ([], lambda v, x: _reposition(v, lon=x), [INF, -INF] + HUGE, "ack"),
     "DO_REPOSITION.param7": ([], lambda v, x: _reposition(v, alt=x), [INF, -INF] + HUGE, "ack"),
+    "DO_REPOSITION.param4": ([], lambda v, x: _reposition(v, yaw=x), [INF, -INF] + HUGE, "ack"),
+    # COMMAND_INT: INT32_MAX in x, y and NaN in z keep the current value (QGC's Pause)
     "COMMAND_INT.DO_REPOSITION.x": ([], lambda v, x: cmd_int(192, 0, x, _home_e7(v)[1], 0.6),
-                                    INT32, "ack"),
+                                    [-2**31, 2**31 - 2], "ack"),
     "COMMAND_INT.DO_REPOSITION.y": ([], lambda v, x: cmd_int(192, 0, _home_e7(v)[0], x, 0.6),
-                                    INT32, "ack"),
+                                    [-2**31, 2**31 - 2], "ack"),
     "COMMAND_INT.DO_REPOSITION.z": ([], lambda v, x: cmd_int(192, 0, *_home_e7(v), x),
-                                    HOSTILE_FLOATS, "ack"),
+                                    [INF, -INF] + HUGE, "ack"),
     "SET_MESSAGE_INTERVAL.param1": ([], lambda v, x: cmd(511, x, 50000), HOSTILE_FLOATS + [-1.0],
                                     "ack"),
     "SET_MESSAGE_INTERVAL.param2": ([], lambda v, x: cmd(511, 30, x), HOSTILE_FLOATS + [-5.0],
@@ -411,8 +413,8 @@ def test_the_requests_of_the_cases_are_accepted_with_sane_values():
         for name, (_setup, build, _, answer) in sorted(CASES.items()):
             if answer != "ack" or name.startswith(("ARM_", "MISSION_START")):
                 continue
-            default = {"DO_REPOSITION.param5": None, "DO_REPOSITION.param6": None,
-                       "DO_REPOSITION.param7": None}
+            default = {"DO_REPOSITION.param4": None, "DO_REPOSITION.param5": None,
+                       "DO_REPOSITION.param6": None, "DO_REPOSITION.param7": None}
             if name in default:
                 msg = _reposition(v)
             elif name.startswith("COMMAND_INT"):

@@ -293,3 +293,87 @@ def test_orbit_set_home_and_return_over_mavlink_in_process():
         assert math.dist((s.x, s.y), (-0.3, -0.4)) < 0.05
     finally:
         v.close()
+
+
+def test_reposition_nan_keeps_the_current_value():
+    """DO_REPOSITION's NaN (COMMAND_INT: INT32_MAX in x, y) keeps the current yaw,
+    latitude, longitude or altitude, each on its own."""
+    keep = math.nan
+    assert command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, keep, keep, keep) == \
+        ("goto", {"x": None, "y": None, "z": None, "psi": None})
+    u = command_protocol.UNSET_INT
+    assert command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, u, u, 100.9, global_int=True) == \
+        ("goto", {"x": None, "y": None, "z": pytest.approx(0.9), "psi": None})
+    name, args = command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.pi / 2, u, u, keep,
+                         global_int=True)
+    assert args == {"x": None, "y": None, "z": None, "psi": pytest.approx(-math.pi / 2)}
+    lat, _, _ = frames.global_from_ned(BRIDGE.home, 0.5, 0.0, 0.0)
+    name, args = command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, lat, keep, keep)
+    assert (args["x"], args["y"], args["z"]) == (pytest.approx(0.5, abs=0.01), None, None)
+
+
+def test_qgc_pause_change_altitude_and_change_heading_in_process():
+    """QGroundControl's Pause, Change Altitude and Change Heading as it sends them (PX4
+    plugin: COMMAND_INT, frame GLOBAL, param 1 -1, param 2 CHANGE_MODE, x and y INT32_MAX,
+    z NaN or the new altitude AMSL, param 4 NaN or the yaw; older versions: COMMAND_LONG
+    with NaN latitude and longitude): a pause mid-leg stops near where the vehicle was,
+    a new altitude or heading leaves the rest as it was."""
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    u, nan = command_protocol.UNSET_INT, math.nan
+
+    def qgc(yaw, alt):
+        return bytes(mavlink.MAVLink_command_int_message(
+            1, 1, C.MAV_FRAME_GLOBAL, C.MAV_CMD_DO_REPOSITION, 0, 0, -1.0,
+            C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, yaw, u, u, alt).pack(gcs))
+
+    def cmd(command, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return bytes(mavlink.MAVLink_command_long_message(1, 1, command, 0, *p).pack(gcs))
+
+    def acks(sent):
+        return [m.result for m in sent if m.get_type() == "COMMAND_ACK"
+                and m.command == C.MAV_CMD_DO_REPOSITION]
+
+    v = SteppedVehicle()
+    try:
+        veh = v.bridge.vehicle
+        v.step(cmd(400, 1))
+        v.step(cmd(22, 0, 0, 0, nan, nan, nan, nan))
+        v.run_for(5.0)
+        home = v.bridge.home
+        x0, y0, z0 = veh.position
+        lat, lon, _ = frames.global_from_ned(home, x0 + 1.5, -y0, 0.0)  # 1.5 m north
+        assert acks(v.step(cmd(192, -1, 1, 0, nan, lat, lon, home[2] + z0))) == \
+            [C.MAV_RESULT_ACCEPTED]
+        v.run_for(3.0)
+        xp, yp, zp = veh.position
+        assert xp - x0 > 0.1, "under way"
+        assert acks(v.step(qgc(nan, nan))) == [C.MAV_RESULT_ACCEPTED]  # Pause
+        assert math.dist(veh.reference[:3], (xp, yp, zp)) < 0.05, "held where it was"
+        assert veh.reference[4:7] == (0.0, 0.0, 0.0)
+        v.run_for(10.0)  # the vehicle overshoots and comes back (its own dynamics)
+        x, y, z = veh.position
+        assert math.dist((x, y, z), (xp, yp, zp)) < 0.05, "paused short of the leg's end"
+        xh, yh, zh = x, y, z
+        assert acks(v.step(qgc(nan, home[2] + zh + 0.4))) == [C.MAV_RESULT_ACCEPTED]
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert z == pytest.approx(zh + 0.4, abs=0.05)
+        assert math.dist((x, y), (xh, yh)) < 0.05
+        psi0 = veh.psi
+        assert acks(v.step(qgc(math.pi / 2, nan))) == [C.MAV_RESULT_ACCEPTED]  # east
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert veh.psi == pytest.approx(-math.pi / 2, abs=0.05) and abs(psi0 + math.pi / 2) > 1
+        assert math.dist((x, y, z), (xh, yh, zh + 0.4)) < 0.05
+        # COMMAND_LONG, NaN latitude and longitude: the altitude only
+        assert acks(v.step(cmd(192, -1, 1, 0, nan, nan, nan, home[2] + zh))) == \
+            [C.MAV_RESULT_ACCEPTED]
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert z == pytest.approx(zh, abs=0.05) and math.dist((x, y), (xh, yh)) < 0.05
+        assert veh.psi == pytest.approx(-math.pi / 2, abs=0.05)
+    finally:
+        v.close()
