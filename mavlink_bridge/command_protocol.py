@@ -100,10 +100,24 @@ def _message_interval(b, p, _gi):
 
 
 def _request_message(b, p, _gi):
+    """REQUEST_MESSAGE: param 1 the message id; for AVAILABLE_MODES, param 2 the mode's
+    index (1 to the number of modes; 0: all)."""
+    if int(p[0]) == modes.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
+        index = p[1]
+        if not (math.isfinite(index) and index == int(index)
+                and 0 <= index <= len(modes.AVAILABLE)):
+            return DENIED, f"No mode of index {index:g}"[:50]
+        b.after_ack += modes.available_modes(int(index))
+        return ACCEPTED, None
     name = STREAM_IDS.get(int(p[0]))
     if name is None:
         return UNSUPPORTED, None
     b.after_ack += b.telemetry.messages(name)
+    return ACCEPTED, None
+
+
+def _protocol_version(b, p, _gi):
+    b.after_ack += b.telemetry.messages("PROTOCOL_VERSION")
     return ACCEPTED, None
 
 
@@ -133,6 +147,7 @@ COMMANDS = {
     C.MAV_CMD_SET_MESSAGE_INTERVAL: _message_interval,
     C.MAV_CMD_REQUEST_MESSAGE: _request_message,
     C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _capabilities,
+    C.MAV_CMD_REQUEST_PROTOCOL_VERSION: _protocol_version,
     C.MAV_CMD_GET_HOME_POSITION: _home,
 }
 

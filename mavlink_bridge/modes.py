@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import development as dev  # the standard-modes messages
 
 from quadcosim.cosim.vehicle import AUTO_MODES, MANUAL_MODES, FlightMode
 
@@ -17,6 +18,17 @@ PX4 = {M.MANUAL: (1, 0), M.ALTCTL: (2, 0), M.POSCTL: (3, 0), M.OFFBOARD: (6, 0),
        M.STABILIZED: (7, 0), M.TAKEOFF: (4, 2), M.HOLD: (4, 3), M.MISSION: (4, 4),
        M.RTL: (4, 5), M.LAND: (4, 6), M.ORBIT: (3, 1)}
 BY_PX4 = {v: k for k, v in PX4.items()}
+#: MAVLink's standard mode of each flight mode, as PX4 maps its modes on a multicopter
+#: (mode_util::getStandardModeFromNavState); the rest are NON_STANDARD
+STANDARD = {M.POSCTL: dev.MAV_STANDARD_MODE_POSITION_HOLD, M.ORBIT: dev.MAV_STANDARD_MODE_ORBIT,
+            M.ALTCTL: dev.MAV_STANDARD_MODE_ALTITUDE_HOLD,
+            M.RTL: dev.MAV_STANDARD_MODE_SAFE_RECOVERY, M.MISSION: dev.MAV_STANDARD_MODE_MISSION,
+            M.LAND: dev.MAV_STANDARD_MODE_LAND, M.TAKEOFF: dev.MAV_STANDARD_MODE_TAKEOFF}
+#: The names PX4 gives its modes (AVAILABLE_MODES.mode_name), in the order listed
+NAMES = {M.MANUAL: "Manual", M.STABILIZED: "Stabilized", M.ALTCTL: "Altitude",
+         M.POSCTL: "Position", M.OFFBOARD: "Offboard", M.TAKEOFF: "Takeoff", M.HOLD: "Hold",
+         M.MISSION: "Mission", M.RTL: "Return", M.LAND: "Land", M.ORBIT: "Orbit"}
+AVAILABLE = tuple(NAMES)  # AVAILABLE_MODES.mode_index - 1 -> mode
 GUIDED = AUTO_MODES | {M.OFFBOARD, M.POSCTL}
 
 
@@ -46,6 +58,20 @@ def heartbeat(mode: FlightMode, armed: bool, autopilot: int):
     state = mavlink.MAV_STATE_ACTIVE if armed else mavlink.MAV_STATE_STANDBY
     return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, autopilot, base,
                                              custom_mode(mode), state, 3)
+
+
+def available_modes(index: int) -> list:
+    """AVAILABLE_MODES for mode ``index`` (1 to the number of modes; 0: all of them)."""
+    chosen = range(1, len(AVAILABLE) + 1) if index == 0 else (index,)
+    return [dev.MAVLink_available_modes_message(
+        len(AVAILABLE), i, STANDARD.get(AVAILABLE[i - 1], dev.MAV_STANDARD_MODE_NON_STANDARD),
+        custom_mode(AVAILABLE[i - 1]), 0, NAMES[AVAILABLE[i - 1]].encode()) for i in chosen]
+
+
+def current_mode(mode: FlightMode):
+    """CURRENT_MODE (the intended mode is not known apart: 0)."""
+    return dev.MAVLink_current_mode_message(
+        STANDARD.get(mode, dev.MAV_STANDARD_MODE_NON_STANDARD), custom_mode(mode), 0)
 
 
 def set_mode_command(p) -> tuple[str, dict] | tuple[int, str]:

@@ -6,6 +6,7 @@ A builder turns the snapshot into messages, in MAVLink's frames and units
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -252,5 +253,56 @@ def _autopilot_version(tm, s):
         [0] * 8, 0, 0, 0x5143534D)]
 
 
-STREAM_IDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in STREAMS}
+class ProtocolVersion(mavlink.MAVLink_message):
+    """PROTOCOL_VERSION (id 300, CRC extra 217, 22 bytes: version, min_version,
+    max_version as uint16, then two 8-byte hashes), which pymavlink's dialects lack: the
+    MAVLink versions the vehicle speaks (x 100). QGroundControl requests it on connecting
+    and speaks MAVLink 1 to a vehicle that does not answer."""
+
+    id = 300
+    msgname = "PROTOCOL_VERSION"
+    fieldnames = ["version", "min_version", "max_version", "spec_version_hash",
+                  "library_version_hash"]
+    ordered_fieldnames = fieldnames
+    fieldtypes = ["uint16_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: dict = {}
+    fieldenums_by_name: dict = {}
+    fieldunits_by_name: dict = {}
+    orders = [0, 1, 2, 3, 4]
+    lengths = [1, 1, 1, 8, 8]
+    array_lengths = [0, 0, 0, 8, 8]
+    crc_extra = 217
+    unpacker = struct.Struct("<HHH8s8s")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, version: int, min_version: int, max_version: int,
+                 spec_version_hash: bytes = bytes(8), library_version_hash: bytes = bytes(8)):
+        super().__init__(ProtocolVersion.id, ProtocolVersion.msgname)
+        self._fieldnames = ProtocolVersion.fieldnames
+        self._instance_field, self._instance_offset = None, -1
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+        self.spec_version_hash = spec_version_hash
+        self.library_version_hash = library_version_hash
+
+    def pack(self, mav, force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(
+            self.version, self.min_version, self.max_version, self.spec_version_hash,
+            self.library_version_hash), force_mavlink1=force_mavlink1)
+
+
+@stream("PROTOCOL_VERSION", 0.0)
+def _protocol_version(tm, s):
+    return [ProtocolVersion(200, 100, 200)]
+
+
+@stream("CURRENT_MODE", 2.0)
+def _current_mode(tm, s):
+    return [modes.current_mode(s.mode)]
+
+
+STREAM_IDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}", None): n for n in STREAMS}
+STREAM_IDS[ProtocolVersion.id] = "PROTOCOL_VERSION"
+STREAM_IDS[modes.dev.MAVLINK_MSG_ID_CURRENT_MODE] = "CURRENT_MODE"
+STREAM_IDS.pop(None)
 STREAM_IDS[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = "HEARTBEAT"

@@ -153,7 +153,7 @@ COMMAND_PARAMS = {
                               6: Range(-1000.0, 10000.0, unset=True)},
     C.MAV_CMD_SET_MESSAGE_INTERVAL: {0: MSG_ID, 1: Range(-1, 3.6e9)},  # us; -1 off, 0 default
     C.MAV_CMD_REQUEST_MESSAGE: {0: MSG_ID},
-    C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: {},
+    C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: {}, C.MAV_CMD_REQUEST_PROTOCOL_VERSION: {},
     C.MAV_CMD_GET_HOME_POSITION: {},
     C.MAV_CMD_DO_CHANGE_SPEED: {1: Range(-2.0, 1000.0)},  # m/s; -1, 0: no change
     C.MAV_CMD_DO_ORBIT: {0: Range(-100.0, 100.0), 1: Range(-5.0, 5.0, unset=True),

@@ -377,3 +377,82 @@ def test_qgc_pause_change_altitude_and_change_heading_in_process():
         assert veh.psi == pytest.approx(-math.pi / 2, abs=0.05)
     finally:
         v.close()
+
+
+def test_protocol_version_and_standard_modes_on_request_in_process():
+    """REQUEST_MESSAGE as QGroundControl sends it on connecting: PROTOCOL_VERSION (its
+    frame checked against the MAVLink C headers: id 300, CRC extra 217, MAVLink 2.0 at
+    most), then AVAILABLE_MODES one index at a time until mode_index reaches
+    number_modes, then CURRENT_MODE; decoded by pymavlink's ``all`` dialect. The standard
+    modes and custom modes expected are PX4's (px4_custom_mode.h, mode_util)."""
+    import struct
+
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import all as full
+
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    wire_out = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    decoder = full.MAVLink(None)
+
+    def request(msg_id, *p):
+        p = list(p) + [0.0] * (6 - len(p))
+        return bytes(mavlink.MAVLink_command_long_message(
+            1, 1, C.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, *p).pack(gcs))
+
+    def answer(sent, msg_id):
+        acks = [m.result for m in sent if m.get_type() == "COMMAND_ACK"
+                and m.command == C.MAV_CMD_REQUEST_MESSAGE]
+        frames_ = [bytes(m.pack(wire_out)) for m in sent if m.get_msgId() == msg_id]
+        return acks, frames_
+
+    # (name: main, sub, standard mode) for PX4 on a multicopter
+    px4 = {"Manual": (1, 0, 0), "Stabilized": (7, 0, 0), "Altitude": (2, 0, 4),
+           "Position": (3, 0, 1), "Offboard": (6, 0, 0), "Takeoff": (4, 2, 8),
+           "Hold": (4, 3, 0), "Mission": (4, 4, 6), "Return": (4, 5, 5), "Land": (4, 6, 7),
+           "Orbit": (3, 1, 2)}
+    v = SteppedVehicle()
+    try:
+        acks, (frame,) = answer(v.step(request(300)), 300)
+        assert acks == [C.MAV_RESULT_ACCEPTED]
+        assert frame[0] == 0xFD and int.from_bytes(frame[7:10], "little") == 300
+        n = frame[1]
+        crc = mavutil.x25crc(frame[1:10 + n])
+        crc.accumulate(bytes([217]))
+        assert int.from_bytes(frame[10 + n:12 + n], "little") == crc.crc
+        payload = frame[10:10 + n] + bytes(22 - n)
+        assert struct.unpack_from("<HHH", payload) == (200, 100, 200)
+        sent = v.step(bytes(mavlink.MAVLink_command_long_message(  # the older request
+            1, 1, C.MAV_CMD_REQUEST_PROTOCOL_VERSION, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs)))
+        assert [m.get_msgId() for m in sent if m.get_msgId() in (77, 300)] == [77, 300]
+
+        seen, index = {}, 1
+        for _ in range(40):  # bounded: QGroundControl's loop
+            acks, (frame,) = answer(v.step(request(435, index)), 435)
+            assert acks == [C.MAV_RESULT_ACCEPTED]
+            m = decoder.parse_char(frame)
+            assert m.get_type() == "AVAILABLE_MODES" and m.mode_index == index
+            name = m.mode_name.rstrip("\0")
+            seen[name] = ((m.custom_mode >> 16) & 0xFF, m.custom_mode >> 24, m.standard_mode)
+            assert not m.properties & full.MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+            if m.mode_index >= m.number_modes:
+                break
+            index += 1
+        assert seen == px4
+        acks, all_frames = answer(v.step(request(435, 0)), 435)  # 0: all of them
+        assert acks == [C.MAV_RESULT_ACCEPTED] and len(all_frames) == len(px4)
+        for bad in (12, 2.5, math.nan):
+            acks, none = answer(v.step(request(435, bad)), 435)
+            assert acks == [C.MAV_RESULT_DENIED] and none == []
+
+        acks, (frame,) = answer(v.step(request(436)), 436)
+        m = decoder.parse_char(frame)
+        assert (m.custom_mode, m.standard_mode) == ((4 << 16) | (3 << 24), 0)  # hold
+        v.step(bytes(mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)
+                     .pack(gcs)))  # position
+        acks, (frame,) = answer(v.step(request(436)), 436)
+        m = decoder.parse_char(frame)
+        assert (m.custom_mode, m.standard_mode) == (3 << 16, 1)
+    finally:
+        v.close()
