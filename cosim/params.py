@@ -107,6 +107,38 @@ def specs(gains: Mapping[str, float]) -> list[ParamSpec]:
                   "Airframe (describes the simulation: a generic quadrotor)"),
         ParamSpec("SYS_AUTOCONFIG", INT32, 0, 0, 2, "Reset parameters on boot (not used)"),
         ParamSpec("MAV_SYS_ID", INT32, 1, 1, 250, "MAVLink system id (read at start)"),
+        *_described(),
+    ]
+
+
+def _fixed(name, type_, value, desc):
+    """A parameter that describes what the simulation is: it cannot be set otherwise."""
+    return ParamSpec(name, type_, value, value, value, desc)
+
+
+def _described() -> list[ParamSpec]:
+    """What PX4 ground stations read on their setup pages and toolbar. The RC mapping,
+    mode slots, battery pack and return delay describe the simulation (fixed values);
+    the battery thresholds are settable and descriptive (the vehicle does not act on the
+    battery)."""
+    no_rc = "no RC channel (the joystick comes as MANUAL_CONTROL, COM_RC_IN_MODE 1)"
+    return [
+        *(_fixed(f"RC_MAP_{axis}", INT32, 0, f"{axis.title()} RC channel: 0, {no_rc}")
+          for axis in ("ROLL", "PITCH", "YAW", "THROTTLE")),
+        _fixed("RC_MAP_FLTMODE", INT32, 0, f"Mode switch RC channel: 0, {no_rc}"),
+        *(_fixed(f"COM_FLTMODE{i}", INT32, -1, "Mode of switch slot: -1, unassigned (no RC)")
+          for i in range(1, 7)),
+        _fixed("BAT1_N_CELLS", INT32, 3, "Battery cells in series (the simulated 3S pack)"),
+        _fixed("BAT1_V_CHARGED", REAL32, 4.2, "Cell voltage when full [V] (simulated pack)"),
+        _fixed("BAT1_V_EMPTY", REAL32, 3.5, "Cell voltage when empty [V] (simulated pack)"),
+        ParamSpec("BAT_LOW_THR", REAL32, 0.15, 0.12, 0.5,
+                  "Low battery level (fraction); descriptive: the vehicle does not act on it"),
+        ParamSpec("BAT_CRIT_THR", REAL32, 0.07, 0.05, 0.25,
+                  "Critical battery level (fraction); descriptive"),
+        ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, 0.03, 0.1,
+                  "Emergency battery level (fraction); descriptive"),
+        _fixed("RTL_LAND_DELAY", REAL32, 0.0, "Return: wait over home before landing [s]: 0, "
+               "it lands at once"),
     ]
 
 

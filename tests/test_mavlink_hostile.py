@@ -45,7 +45,7 @@ HANDLED = ["HEARTBEAT", "REQUEST_DATA_STREAM", "PARAM_REQUEST_READ", "PARAM_REQU
            "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
            "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "MANUAL_CONTROL"]
 #: The commands it supports (docs/mavlink.md), by MAVLink number
-COMMANDS = [400, 22, 21, 20, 176, 300, 192, 511, 512, 520, 410, 178]
+COMMANDS = [400, 22, 21, 20, 176, 300, 192, 511, 512, 519, 520, 410, 178]
 MODES = {"manual", "stabilized", "altctl", "posctl", "offboard", "takeoff", "hold", "mission",
          "rtl", "land"}
 INT_RANGES = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),

@@ -456,3 +456,67 @@ def test_protocol_version_and_standard_modes_on_request_in_process():
         assert (m.custom_mode, m.standard_mode) == (3 << 16, 1)
     finally:
         v.close()
+
+
+def test_the_setup_parameters_describe_the_simulation_in_process():
+    """The PX4 parameters QGroundControl's setup pages and toolbar read: the battery pack
+    they describe is the one the telemetry reports (full: N_CELLS x V_CHARGED, empty:
+    N_CELLS x V_EMPTY, in BATTERY_STATUS's cells); the descriptive fixed values (no RC
+    channel, no mode-switch slot, the pack, landing at once on return) refuse another
+    value with PARAM_VALUE keeping theirs; the battery thresholds take PX4's range."""
+    import struct
+
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def read(name):
+        return bytes(mavlink.MAVLink_param_request_read_message(1, 1, name.encode(), -1)
+                     .pack(gcs))
+
+    def put(name, value, ptype):
+        raw = struct.unpack("<f", struct.pack("<i", value))[0] if ptype == 6 else value
+        return bytes(mavlink.MAVLink_param_set_message(1, 1, name.encode(), raw, ptype)
+                     .pack(gcs))
+
+    def value(sent, name):
+        (m,) = [m for m in sent if m.get_type() == "PARAM_VALUE" and m.param_id == name]
+        if m.param_type == 6:
+            return struct.unpack("<i", struct.pack("<f", m.param_value))[0]
+        return m.param_value
+
+    v = SteppedVehicle()
+    try:
+        got = {n: value(v.step(read(n)), n) for n in
+               ("BAT1_N_CELLS", "BAT1_V_CHARGED", "BAT1_V_EMPTY", "RC_MAP_ROLL",
+                "RC_MAP_THROTTLE", "RC_MAP_FLTMODE", "COM_FLTMODE1", "COM_FLTMODE6",
+                "BAT_LOW_THR", "BAT_CRIT_THR", "BAT_EMERGEN_THR", "RTL_LAND_DELAY")}
+        assert got["RC_MAP_ROLL"] == got["RC_MAP_THROTTLE"] == got["RC_MAP_FLTMODE"] == 0
+        assert got["COM_FLTMODE1"] == got["COM_FLTMODE6"] == -1
+        assert got["BAT_LOW_THR"] > got["BAT_CRIT_THR"] > got["BAT_EMERGEN_THR"] > 0
+        (bat,) = v.bridge.telemetry.messages("BATTERY_STATUS")  # as streamed
+        cells = [c for c in bat.voltages if c != 65535]
+        assert len(cells) == got["BAT1_N_CELLS"]
+        assert bat.battery_remaining == 100
+        assert sum(cells) / 1000 == pytest.approx(got["BAT1_N_CELLS"] * got["BAT1_V_CHARGED"],
+                                                  abs=0.01)
+        tm = v.bridge.telemetry
+        empty = tm.snapshot.__class__(t=600.0, armed=True)  # ten minutes of flight
+        tm.snapshot, kept = empty, tm.snapshot
+        volt, remaining = tm.battery()
+        tm.snapshot = kept
+        assert remaining == 0
+        assert volt == pytest.approx(got["BAT1_N_CELLS"] * got["BAT1_V_EMPTY"], abs=0.01)
+        for name, new, ptype in (("RC_MAP_ROLL", 1, 6), ("COM_FLTMODE1", 2, 6),
+                                 ("BAT1_N_CELLS", 4, 6), ("RTL_LAND_DELAY", 5.0, 9)):
+            sent = v.step(put(name, new, ptype))
+            sent += v.step()
+            assert value(sent, name) == got[name], name
+        sent = v.step(put("BAT_LOW_THR", 0.2, 9))
+        sent += v.step()
+        assert value(sent, "BAT_LOW_THR") == pytest.approx(0.2)
+        sent = v.step(put("BAT_LOW_THR", 0.6, 9))
+        sent += v.step()
+        assert value(sent, "BAT_LOW_THR") == pytest.approx(0.2)
+    finally:
+        v.close()
