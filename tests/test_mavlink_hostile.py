@@ -322,6 +322,8 @@ CASES = {
     "SET_MESSAGE_INTERVAL.param2": ([], lambda v, x: cmd(511, 30, x), HOSTILE_FLOATS + [-5.0],
                                     "ack"),
     "REQUEST_MESSAGE.param1": ([], lambda v, x: cmd(512, x), HOSTILE_FLOATS + [-148.0], "ack"),
+    "REQUEST_MESSAGE.AVAILABLE_MODES.param2": ([], lambda v, x: cmd(512, 435, x),
+                                               HOSTILE_FLOATS + [-1.0, 2.5, 12.0], "ack"),
     "DO_CHANGE_SPEED.param2": ([], lambda v, x: cmd(178, 1, x), HOSTILE_FLOATS, "ack"),
     "MISSION_START.param1": ([], lambda v, x: cmd(300, x), [INF, -INF] + HUGE + [-5.0], "ack"),
     "SET_POSITION_TARGET_LOCAL_NED.x": (OFFBOARD, lambda v, x: _setpoint(x=x), HOSTILE_FLOATS,
@@ -421,6 +423,8 @@ def test_the_requests_of_the_cases_are_accepted_with_sane_values():
                 msg = cmd_int(192, 0, *_home_e7(v), home[2] + 0.6)
             elif name.startswith("SET_MESSAGE_INTERVAL"):
                 msg = cmd(511, 30, 100000)
+            elif name.startswith("REQUEST_MESSAGE.AVAILABLE_MODES"):
+                msg = cmd(512, 435, 3.0)
             elif name.startswith("REQUEST_MESSAGE"):
                 msg = cmd(512, 148)
             elif name.startswith("DO_CHANGE_SPEED"):
