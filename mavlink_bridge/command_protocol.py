@@ -44,11 +44,13 @@ def _mission_start(b, p, _gi):
 
 
 def _reposition(b, p, global_int):
-    lat, lon, alt = p[4], p[5], p[6]
-    if global_int:
-        lat, lon = lat / 1e7, lon / 1e7
-    x, y, z = frames.paper_from_ned(*frames.ned_from_global(b.home, lat, lon, alt))
-    return "goto", {"x": x, "y": y, "z": z}
+    """DO_REPOSITION: param 4 the yaw [rad], params 5-7 where to go; each NaN (or, in
+    COMMAND_INT, INT32_MAX) keeps the vehicle's own: QGC's Pause sends all of them NaN,
+    Change Altitude only the altitude, Change Heading only the yaw."""
+    x, y, z = _global(b, p, global_int)
+    yaw = p[3]
+    return "goto", {"x": x, "y": y, "z": z, "psi": None if math.isnan(yaw) else
+                    frames.yaw_to_psi(math.remainder(yaw, 2 * math.pi))}
 
 
 def _global(b, p, global_int) -> tuple:
@@ -98,10 +100,24 @@ def _message_interval(b, p, _gi):
 
 
 def _request_message(b, p, _gi):
+    """REQUEST_MESSAGE: param 1 the message id; for AVAILABLE_MODES, param 2 the mode's
+    index (1 to the number of modes; 0: all)."""
+    if int(p[0]) == modes.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
+        index = p[1]
+        if not (math.isfinite(index) and index == int(index)
+                and 0 <= index <= len(modes.AVAILABLE)):
+            return DENIED, f"No mode of index {index:g}"[:50]
+        b.after_ack += modes.available_modes(int(index))
+        return ACCEPTED, None
     name = STREAM_IDS.get(int(p[0]))
     if name is None:
         return UNSUPPORTED, None
     b.after_ack += b.telemetry.messages(name)
+    return ACCEPTED, None
+
+
+def _protocol_version(b, p, _gi):
+    b.after_ack += b.telemetry.messages("PROTOCOL_VERSION")
     return ACCEPTED, None
 
 
@@ -131,6 +147,7 @@ COMMANDS = {
     C.MAV_CMD_SET_MESSAGE_INTERVAL: _message_interval,
     C.MAV_CMD_REQUEST_MESSAGE: _request_message,
     C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _capabilities,
+    C.MAV_CMD_REQUEST_PROTOCOL_VERSION: _protocol_version,
     C.MAV_CMD_GET_HOME_POSITION: _home,
 }
 

@@ -293,3 +293,230 @@ def test_orbit_set_home_and_return_over_mavlink_in_process():
         assert math.dist((s.x, s.y), (-0.3, -0.4)) < 0.05
     finally:
         v.close()
+
+
+def test_reposition_nan_keeps_the_current_value():
+    """DO_REPOSITION's NaN (COMMAND_INT: INT32_MAX in x, y) keeps the current yaw,
+    latitude, longitude or altitude, each on its own."""
+    keep = math.nan
+    assert command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, keep, keep, keep) == \
+        ("goto", {"x": None, "y": None, "z": None, "psi": None})
+    u = command_protocol.UNSET_INT
+    assert command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, u, u, 100.9, global_int=True) == \
+        ("goto", {"x": None, "y": None, "z": pytest.approx(0.9), "psi": None})
+    name, args = command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.pi / 2, u, u, keep,
+                         global_int=True)
+    assert args == {"x": None, "y": None, "z": None, "psi": pytest.approx(-math.pi / 2)}
+    lat, _, _ = frames.global_from_ned(BRIDGE.home, 0.5, 0.0, 0.0)
+    name, args = command(C.MAV_CMD_DO_REPOSITION, -1, 1, 0, keep, lat, keep, keep)
+    assert (args["x"], args["y"], args["z"]) == (pytest.approx(0.5, abs=0.01), None, None)
+
+
+def test_qgc_pause_change_altitude_and_change_heading_in_process():
+    """QGroundControl's Pause, Change Altitude and Change Heading as it sends them (PX4
+    plugin: COMMAND_INT, frame GLOBAL, param 1 -1, param 2 CHANGE_MODE, x and y INT32_MAX,
+    z NaN or the new altitude AMSL, param 4 NaN or the yaw; older versions: COMMAND_LONG
+    with NaN latitude and longitude): a pause mid-leg stops near where the vehicle was,
+    a new altitude or heading leaves the rest as it was."""
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    u, nan = command_protocol.UNSET_INT, math.nan
+
+    def qgc(yaw, alt):
+        return bytes(mavlink.MAVLink_command_int_message(
+            1, 1, C.MAV_FRAME_GLOBAL, C.MAV_CMD_DO_REPOSITION, 0, 0, -1.0,
+            C.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, 0.0, yaw, u, u, alt).pack(gcs))
+
+    def cmd(command, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return bytes(mavlink.MAVLink_command_long_message(1, 1, command, 0, *p).pack(gcs))
+
+    def acks(sent):
+        return [m.result for m in sent if m.get_type() == "COMMAND_ACK"
+                and m.command == C.MAV_CMD_DO_REPOSITION]
+
+    v = SteppedVehicle()
+    try:
+        veh = v.bridge.vehicle
+        v.step(cmd(400, 1))
+        v.step(cmd(22, 0, 0, 0, nan, nan, nan, nan))
+        v.run_for(5.0)
+        home = v.bridge.home
+        x0, y0, z0 = veh.position
+        lat, lon, _ = frames.global_from_ned(home, x0 + 1.5, -y0, 0.0)  # 1.5 m north
+        assert acks(v.step(cmd(192, -1, 1, 0, nan, lat, lon, home[2] + z0))) == \
+            [C.MAV_RESULT_ACCEPTED]
+        v.run_for(3.0)
+        xp, yp, zp = veh.position
+        assert xp - x0 > 0.1, "under way"
+        assert acks(v.step(qgc(nan, nan))) == [C.MAV_RESULT_ACCEPTED]  # Pause
+        assert math.dist(veh.reference[:3], (xp, yp, zp)) < 0.05, "held where it was"
+        assert veh.reference[4:7] == (0.0, 0.0, 0.0)
+        v.run_for(10.0)  # the vehicle overshoots and comes back (its own dynamics)
+        x, y, z = veh.position
+        assert math.dist((x, y, z), (xp, yp, zp)) < 0.05, "paused short of the leg's end"
+        xh, yh, zh = x, y, z
+        assert acks(v.step(qgc(nan, home[2] + zh + 0.4))) == [C.MAV_RESULT_ACCEPTED]
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert z == pytest.approx(zh + 0.4, abs=0.05)
+        assert math.dist((x, y), (xh, yh)) < 0.05
+        psi0 = veh.psi
+        assert acks(v.step(qgc(math.pi / 2, nan))) == [C.MAV_RESULT_ACCEPTED]  # east
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert veh.psi == pytest.approx(-math.pi / 2, abs=0.05) and abs(psi0 + math.pi / 2) > 1
+        assert math.dist((x, y, z), (xh, yh, zh + 0.4)) < 0.05
+        # COMMAND_LONG, NaN latitude and longitude: the altitude only
+        assert acks(v.step(cmd(192, -1, 1, 0, nan, nan, nan, home[2] + zh))) == \
+            [C.MAV_RESULT_ACCEPTED]
+        v.run_for(6.0)
+        x, y, z = veh.position
+        assert z == pytest.approx(zh, abs=0.05) and math.dist((x, y), (xh, yh)) < 0.05
+        assert veh.psi == pytest.approx(-math.pi / 2, abs=0.05)
+    finally:
+        v.close()
+
+
+def test_protocol_version_and_standard_modes_on_request_in_process():
+    """REQUEST_MESSAGE as QGroundControl sends it on connecting: PROTOCOL_VERSION (its
+    frame checked against the MAVLink C headers: id 300, CRC extra 217, MAVLink 2.0 at
+    most), then AVAILABLE_MODES one index at a time until mode_index reaches
+    number_modes, then CURRENT_MODE; decoded by pymavlink's ``all`` dialect. The standard
+    modes and custom modes expected are PX4's (px4_custom_mode.h, mode_util)."""
+    import struct
+
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import all as full
+
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    wire_out = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    decoder = full.MAVLink(None)
+
+    def request(msg_id, *p):
+        p = list(p) + [0.0] * (6 - len(p))
+        return bytes(mavlink.MAVLink_command_long_message(
+            1, 1, C.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, *p).pack(gcs))
+
+    def answer(sent, msg_id):
+        acks = [m.result for m in sent if m.get_type() == "COMMAND_ACK"
+                and m.command == C.MAV_CMD_REQUEST_MESSAGE]
+        frames_ = [bytes(m.pack(wire_out)) for m in sent if m.get_msgId() == msg_id]
+        return acks, frames_
+
+    # (name: main, sub, standard mode) for PX4 on a multicopter
+    px4 = {"Manual": (1, 0, 0), "Stabilized": (7, 0, 0), "Altitude": (2, 0, 4),
+           "Position": (3, 0, 1), "Offboard": (6, 0, 0), "Takeoff": (4, 2, 8),
+           "Hold": (4, 3, 0), "Mission": (4, 4, 6), "Return": (4, 5, 5), "Land": (4, 6, 7),
+           "Orbit": (3, 1, 2)}
+    v = SteppedVehicle()
+    try:
+        acks, (frame,) = answer(v.step(request(300)), 300)
+        assert acks == [C.MAV_RESULT_ACCEPTED]
+        assert frame[0] == 0xFD and int.from_bytes(frame[7:10], "little") == 300
+        n = frame[1]
+        crc = mavutil.x25crc(frame[1:10 + n])
+        crc.accumulate(bytes([217]))
+        assert int.from_bytes(frame[10 + n:12 + n], "little") == crc.crc
+        payload = frame[10:10 + n] + bytes(22 - n)
+        assert struct.unpack_from("<HHH", payload) == (200, 100, 200)
+        sent = v.step(bytes(mavlink.MAVLink_command_long_message(  # the older request
+            1, 1, C.MAV_CMD_REQUEST_PROTOCOL_VERSION, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs)))
+        assert [m.get_msgId() for m in sent if m.get_msgId() in (77, 300)] == [77, 300]
+
+        seen, index = {}, 1
+        for _ in range(40):  # bounded: QGroundControl's loop
+            acks, (frame,) = answer(v.step(request(435, index)), 435)
+            assert acks == [C.MAV_RESULT_ACCEPTED]
+            m = decoder.parse_char(frame)
+            assert m.get_type() == "AVAILABLE_MODES" and m.mode_index == index
+            name = m.mode_name.rstrip("\0")
+            seen[name] = ((m.custom_mode >> 16) & 0xFF, m.custom_mode >> 24, m.standard_mode)
+            assert not m.properties & full.MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+            if m.mode_index >= m.number_modes:
+                break
+            index += 1
+        assert seen == px4
+        acks, all_frames = answer(v.step(request(435, 0)), 435)  # 0: all of them
+        assert acks == [C.MAV_RESULT_ACCEPTED] and len(all_frames) == len(px4)
+        for bad in (12, 2.5, math.nan):
+            acks, none = answer(v.step(request(435, bad)), 435)
+            assert acks == [C.MAV_RESULT_DENIED] and none == []
+
+        acks, (frame,) = answer(v.step(request(436)), 436)
+        m = decoder.parse_char(frame)
+        assert (m.custom_mode, m.standard_mode) == ((4 << 16) | (3 << 24), 0)  # hold
+        v.step(bytes(mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)
+                     .pack(gcs)))  # position
+        acks, (frame,) = answer(v.step(request(436)), 436)
+        m = decoder.parse_char(frame)
+        assert (m.custom_mode, m.standard_mode) == (3 << 16, 1)
+    finally:
+        v.close()
+
+
+def test_the_setup_parameters_describe_the_simulation_in_process():
+    """The PX4 parameters QGroundControl's setup pages and toolbar read: the battery pack
+    they describe is the one the telemetry reports (full: N_CELLS x V_CHARGED, empty:
+    N_CELLS x V_EMPTY, in BATTERY_STATUS's cells); the descriptive fixed values (no RC
+    channel, no mode-switch slot, the pack, landing at once on return) refuse another
+    value with PARAM_VALUE keeping theirs; the battery thresholds take PX4's range."""
+    import struct
+
+    from vehicle import SteppedVehicle
+
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def read(name):
+        return bytes(mavlink.MAVLink_param_request_read_message(1, 1, name.encode(), -1)
+                     .pack(gcs))
+
+    def put(name, value, ptype):
+        raw = struct.unpack("<f", struct.pack("<i", value))[0] if ptype == 6 else value
+        return bytes(mavlink.MAVLink_param_set_message(1, 1, name.encode(), raw, ptype)
+                     .pack(gcs))
+
+    def value(sent, name):
+        (m,) = [m for m in sent if m.get_type() == "PARAM_VALUE" and m.param_id == name]
+        if m.param_type == 6:
+            return struct.unpack("<i", struct.pack("<f", m.param_value))[0]
+        return m.param_value
+
+    v = SteppedVehicle()
+    try:
+        got = {n: value(v.step(read(n)), n) for n in
+               ("BAT1_N_CELLS", "BAT1_V_CHARGED", "BAT1_V_EMPTY", "RC_MAP_ROLL",
+                "RC_MAP_THROTTLE", "RC_MAP_FLTMODE", "COM_FLTMODE1", "COM_FLTMODE6",
+                "BAT_LOW_THR", "BAT_CRIT_THR", "BAT_EMERGEN_THR", "RTL_LAND_DELAY")}
+        assert got["RC_MAP_ROLL"] == got["RC_MAP_THROTTLE"] == got["RC_MAP_FLTMODE"] == 0
+        assert got["COM_FLTMODE1"] == got["COM_FLTMODE6"] == -1
+        assert got["BAT_LOW_THR"] > got["BAT_CRIT_THR"] > got["BAT_EMERGEN_THR"] > 0
+        (bat,) = v.bridge.telemetry.messages("BATTERY_STATUS")  # as streamed
+        cells = [c for c in bat.voltages if c != 65535]
+        assert len(cells) == got["BAT1_N_CELLS"]
+        assert bat.battery_remaining == 100
+        assert sum(cells) / 1000 == pytest.approx(got["BAT1_N_CELLS"] * got["BAT1_V_CHARGED"],
+                                                  abs=0.01)
+        tm = v.bridge.telemetry
+        empty = tm.snapshot.__class__(t=600.0, armed=True)  # ten minutes of flight
+        tm.snapshot, kept = empty, tm.snapshot
+        volt, remaining = tm.battery()
+        tm.snapshot = kept
+        assert remaining == 0
+        assert volt == pytest.approx(got["BAT1_N_CELLS"] * got["BAT1_V_EMPTY"], abs=0.01)
+        for name, new, ptype in (("RC_MAP_ROLL", 1, 6), ("COM_FLTMODE1", 2, 6),
+                                 ("BAT1_N_CELLS", 4, 6), ("RTL_LAND_DELAY", 5.0, 9)):
+            sent = v.step(put(name, new, ptype))
+            sent += v.step()
+            assert value(sent, name) == got[name], name
+        sent = v.step(put("BAT_LOW_THR", 0.2, 9))
+        sent += v.step()
+        assert value(sent, "BAT_LOW_THR") == pytest.approx(0.2)
+        sent = v.step(put("BAT_LOW_THR", 0.6, 9))
+        sent += v.step()
+        assert value(sent, "BAT_LOW_THR") == pytest.approx(0.2)
+    finally:
+        v.close()
