@@ -171,6 +171,10 @@ class Master:
         self.stepped = [u for u in self.units if not getattr(u, "feedthrough", False)]
         self._incoming = incoming
         self._copies = {name: _slices(c) for name, c in incoming.items()}
+        # what _exchange walks each point: each feedthrough unit with its copies, in
+        # order; then the copies into every stepped unit, in the units' order
+        self._ft_plan = [(u, self._copies[u.name]) for u in order]
+        self._stepped_copies = [c for u in self.stepped for c in self._copies[u.name]]
 
     def _transfer(self, unit) -> None:
         for su, s0, s1, du, d0, d1 in self._copies[unit.name]:
@@ -199,17 +203,20 @@ class Master:
         self._stop_requested = reason
 
     def _exchange(self, k: int, t: float) -> None:
-        while not self.commands.empty():
+        commands = self.commands
+        while not commands.empty():
             try:
-                cmd = self.commands.get_nowait()
+                cmd = commands.get_nowait()
             except queue.Empty:  # pragma: no cover - a single consumer
                 break
             cmd(self)
-        for u in self.feedthrough_order:
-            self._transfer(u)
+        # _transfer(u) written out: the feedthrough units in order, then the stepped ones
+        for u, copies in self._ft_plan:
+            for su, s0, s1, du, d0, d1 in copies:
+                du.inputs[d0:d1] = su.outputs[s0:s1]
             u.evaluate(k, t)
-        for u in self.stepped:
-            self._transfer(u)
+        for su, s0, s1, du, d0, d1 in self._stepped_copies:
+            du.inputs[d0:d1] = su.outputs[s0:s1]
 
     def run(self, n_steps: int | None = None, *,
             script: Callable[[Master, int], None] | None = None) -> RunResult:
@@ -225,6 +232,8 @@ class Master:
         period = self.T / self.realtime if self.realtime else 0.0
         started = []
         k = 0
+        T, t0, num, den = self.T, self.t0, self._num, self._den
+        stepped, exchange, isfinite = self.stepped, self._exchange, math.isfinite
         try:
             for u in self.units:
                 u.setup(self.t0)
@@ -233,11 +242,11 @@ class Master:
                 obs.on_start(self)
             pace0 = time.perf_counter()  # pacing starts at point 0, after the set-up
             while True:
-                t = self.time_of(k)
+                t = t0 + k * num / den if den else t0 + k * T  # time_of(k)
                 self.k = k
                 if script is not None:
                     script(self, k)
-                self._exchange(k, t)
+                exchange(k, t)
                 for obs in self.observers:
                     obs.on_step(self, k, t)
                 result.steps, result.t_end = k, t
@@ -245,9 +254,10 @@ class Master:
                     if self._stop_requested:
                         result.status, result.reason = "interrupted", self._stop_requested
                     break
-                for u in self.stepped:
-                    u.do_step(k, t, self.T)
-                    check_finite(u, t)
+                for u in stepped:
+                    u.do_step(k, t, T)
+                    if not isfinite(sum(u.outputs)):  # check_finite's test, then its report
+                        check_finite(u, t)
                 k += 1
                 if period:
                     deadline = pace0 + k * period

@@ -129,7 +129,7 @@ class Recorder(Observer):
 
     def on_step(self, master: Master, k: int, t: float) -> None:
         rows = self._rows
-        rows.append((t, *[values[:] for values in self._units]))
+        rows.append((t, *map(list.copy, self._units)))  # the units' lists, copied
         if len(rows) >= self._every:
             self._flush()
 
