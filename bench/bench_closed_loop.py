@@ -158,11 +158,11 @@ def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
 # ---- 4. breakdown --------------------------------------------------------------------------
 
 PARTS = (
-    ("time_of", "Master.time_of(k) (Fraction k T -> float)"),
+    ("time_of", "t_k = t0 + k num / den (Master.time_of written out)"),
     ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} connections)"),
     ("plant", "PlantUnit.do_step: set {n_in} inputs, fmi2DoStep, get {n_out} outputs"),
     ("controller", "ControllerUnit.do_step"),
-    ("check", "check_finite, plant + controller"),
+    ("check", "finite outputs (sum test), plant + controller"),
     ("recorder", "Recorder.on_step, writing results.csv"),
 )
 NO_RECORDER = tuple(key for key, _ in PARTS if key != "recorder")
@@ -206,6 +206,8 @@ def breakdown(scenario: Scenario, n: int,
     acc = dict.fromkeys((key for key, _ in PARTS), 0)
     ns = time.perf_counter_ns
     h = master.T
+    t0, num, den = master.t0, master._num, master._den
+    isfinite = math.isfinite
     for u in units:
         u.setup(master.t0)
     if recorder:
@@ -214,7 +216,7 @@ def breakdown(scenario: Scenario, n: int,
     try:
         for k in range(n_warm + n):
             a = ns()
-            t = master.time_of(k)
+            t = t0 + k * num / den if den else t0 + k * h
             master.k = k
             b = ns()
             master._exchange(k, t)
@@ -223,11 +225,13 @@ def breakdown(scenario: Scenario, n: int,
             d = ns()
             plant.do_step(k, t, h)
             g = ns()
-            check_finite(plant, t)
+            if not isfinite(sum(plant.outputs)):
+                check_finite(plant, t)
             i = ns()
             controller.do_step(k, t, h)
             j = ns()
-            check_finite(controller, t)
+            if not isfinite(sum(controller.outputs)):
+                check_finite(controller, t)
             m = ns()
             if k >= n_warm:
                 acc["time_of"] += b - a

@@ -101,11 +101,12 @@ class SensorUnit:
         self._rng = random.Random(self.seed)
 
     def evaluate(self, k: int, t: float) -> None:
-        sp, sa, g = self.noise_position, self.noise_angle, self._rng.gauss
+        sp, sa = self.noise_position, self.noise_angle
         i = self.inputs
         if sp == 0.0 and sa == 0.0:
             self.outputs[:] = i
             return
+        g = self._rng.gauss
         self.outputs[:] = (i[0] + g(0, sp), i[1] + g(0, sp), i[2] + g(0, sp),
                            i[3] + g(0, sa), i[4] + g(0, sa), i[5] + g(0, sa))
 
@@ -174,6 +175,9 @@ class DisturbanceUnit:
         self.evaluate(0, t0)
 
     def evaluate(self, k: int, t: float) -> None:
+        if not self.gusts:
+            self.outputs[:] = (0.0, 0.0, 0.0)
+            return
         f = [0.0, 0.0, 0.0]
         for gust in self.gusts:
             s = gust.scale(t)
