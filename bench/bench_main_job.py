@@ -11,11 +11,13 @@ the table gives the median and the lowest of the repeats, and the ratios of the 
    trajectory to a CSV);
 2. per simulated second: ``quadcosim run --no-figures`` against the script, both over
    ``--long`` simulated seconds; the marginal cost (long run - 20 s run) / (long - 20)
-   leaves the start-up out, the plain cost (long run / long) keeps it in;
+   leaves the start-up out, the plain cost (long run / long) keeps it in (at the default
+   1500 s the long runs are about 1 s and 6 s; at 300 s the 0.2 s between quadcosim's
+   two runs drowns in a shared machine's noise);
 3. the fixed cost of ``quadcosim run``: one communication step, no figures (imports,
    scenario, FMU instantiation, files).
 
-    python bench/bench_main_job.py [--repeat 5] [--long 300]
+    python bench/bench_main_job.py [--repeat 5] [--long 1500]
 """
 
 from __future__ import annotations
@@ -53,8 +55,8 @@ def _time(cmd: list[str]) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", type=int, default=5, help="repeats (default 5)")
-    ap.add_argument("--long", type=float, default=300.0,
-                    help="simulated seconds of the per-simulated-second runs (default 300)")
+    ap.add_argument("--long", type=float, default=1500.0,
+                    help="simulated seconds of the per-simulated-second runs (default 1500)")
     args = ap.parse_args(argv)
     if args.repeat < 1 or not args.long > SHORT:
         ap.error(f"--repeat must be >= 1 and --long > {SHORT:g}")
