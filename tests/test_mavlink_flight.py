@@ -12,10 +12,12 @@ from pymavlink.mavutil import mavlink
 
 from quadcosim.mavlink_bridge import frames
 
-from vehicle import GCS, Served, free_udp_port, served
+from vehicle import GCS, Served, free_udp_port, served, wait_sim
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
 NAN = float("nan")
+#: flights whose checks are in simulated time run this many times faster than real time
+FAST = 6.0
 
 
 def _take_off(g, b, alt=0.5):
@@ -37,7 +39,7 @@ def _upload(g, items):
 
 
 def test_mission_upload_download_fly(tmp_path):
-    with served(tmp_path) as v:
+    with served(tmp_path, realtime=FAST) as v:
         g, b = GCS(v.port), v.bridge
         home = b.home
         legs = [(0.6, 0.0, 0.6), (0.6, -0.5, 0.8), (0.0, -0.5, 0.6)]  # north, east, up [m]
@@ -115,7 +117,7 @@ def test_joystick_drives_the_manual_yaw_axis_and_loss_returns_to_hold(tmp_path):
 
 
 def test_command_int_reposition_and_out_of_range(tmp_path):
-    with served(tmp_path) as v:
+    with served(tmp_path, realtime=FAST) as v:
         g, b = GCS(v.port), v.bridge
         _take_off(g, b)
         lat, lon, _ = frames.global_from_ned(b.home, 0.3, 0.3, 0.0)
@@ -126,7 +128,7 @@ def test_command_int_reposition_and_out_of_range(tmp_path):
             return g.wait("COMMAND_ACK", 3, cond=lambda m: m.command == 192)
 
         assert cmd_int(frames.degE7(lat), frames.degE7(lon), b.home[2] + 0.7).result == ACCEPTED
-        time.sleep(8)
+        wait_sim(b, 8.0)
         n, e, d = frames.ned_from_paper(b.snapshot.x, b.snapshot.y, b.snapshot.z)
         assert (n, e, -d) == pytest.approx((0.3, 0.3, 0.7), abs=0.05)
         assert cmd_int(frames.degE7(lat), frames.degE7(lon), b.home[2] + 500).result == DENIED

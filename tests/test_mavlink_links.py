@@ -11,7 +11,7 @@ from pymavlink.mavutil import mavlink
 
 from quadcosim.mavlink_bridge import frames
 
-from vehicle import GCS, Served, free_tcp_port, free_udp_port
+from vehicle import GCS, Served, free_tcp_port, free_udp_port, wait_sim
 
 NAN = float("nan")
 
@@ -41,7 +41,7 @@ def test_udp_and_tcp_clients_at_once_and_the_generic_dialect(tmp_path):
 
 def test_global_setpoint_in_offboard(tmp_path):
     port = free_udp_port()
-    v = Served([f"udpout:127.0.0.1:{port}"], tmp_path, max_seconds=90)
+    v = Served([f"udpout:127.0.0.1:{port}"], tmp_path, realtime=6.0, max_seconds=90)
     try:
         g, b = GCS(port), v.bridge
         assert g.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
@@ -52,7 +52,7 @@ def test_global_setpoint_in_offboard(tmp_path):
         g.mav.set_position_target_global_int_send(
             0, 1, 1, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
             frames.degE7(lat), frames.degE7(lon), 0.8, 0, 0, 0, 0, 0, 0, 0, 0)
-        time.sleep(9)
+        wait_sim(b, 9.0)
         s = b.snapshot
         assert frames.ned_from_paper(s.x, s.y, s.z) == pytest.approx((-0.3, 0.4, -0.8),
                                                                      abs=0.05)

@@ -85,6 +85,16 @@ def served(tmp_path, **kw):
         v.stop()
 
 
+def wait_sim(bridge, seconds: float, timeout: float = 60.0) -> None:
+    """Wait until the served vehicle's simulated time has advanced by `seconds` (bounded by
+    `timeout` wall-clock seconds): a wait that means the same at any real-time factor."""
+    end_t = bridge.snapshot.t + seconds
+    end = time.monotonic() + timeout
+    while bridge.snapshot.t < end_t:
+        assert time.monotonic() < end, f"the vehicle did not reach t = {end_t:.2f} s"
+        time.sleep(0.02)
+
+
 class GCS:
     """A pymavlink ground station listening where the vehicle sends (udpin)."""
 
