@@ -578,16 +578,23 @@ scenario = "{base}"
     assert "3/3" in err and "run/s" in err and "failed=3" in err, err
 
 
-def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path):
+def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path, monkeypatch, capsys):
+    """The command in this process (``cli.main``), the connection given 2 s, not 10 s."""
     import socket
+
+    from quadcosim.cli import main
+    from quadcosim.cosim.sweep import backends
 
     with socket.socket() as s:  # a loopback port that nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    proc = cli("sweep", write_spec(tmp_path), "--scheduler", f"tcp://127.0.0.1:{port}",
-               "--out", tmp_path / "out", cwd=tmp_path, timeout=120)
-    assert proc.returncode == 2 and "cannot connect" in proc.stderr, proc.stderr
-    assert "Traceback" not in proc.stderr
+    monkeypatch.setattr(backends, "CONNECT_TIMEOUT", 2)
+    monkeypatch.chdir(tmp_path)
+    rc = main(["sweep", str(write_spec(tmp_path)), "--scheduler", f"tcp://127.0.0.1:{port}",
+               "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot connect" in err, err
+    assert "Traceback" not in err
 
 
 def test_gusts_sampled_by_index(tmp_path, fmu_path):
