@@ -183,10 +183,10 @@ def test_a_scenarios_mission_downloads_as_waypoints():
 # ---- a served mission ----------------------------------------------------------------------
 
 def test_a_served_mission_flies_as_it_runs_and_a_ground_station_sees_it(tmp_path):
-    """scenarios/mission.toml served (4 times real time): its script runs live; a ground
+    """scenarios/mission.toml served (8 times real time): its script runs live; a ground
     station downloads the scenario's mission and sees every item reached, the return and
     the landing."""
-    with served(tmp_path, scenario="mission", realtime=4.0, max_seconds=30) as v:
+    with served(tmp_path, scenario="mission", realtime=8.0, max_seconds=30) as v:
         g = GCS(v.port)
         g.mav.mission_request_list_send(1, 1, C.MAV_MISSION_TYPE_MISSION)
         count = g.wait("MISSION_COUNT", 3)
