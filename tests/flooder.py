@@ -185,7 +185,8 @@ def main() -> None:
         command(511, 30, 0, when="after")
         command(176, 1, 4, 3, when="after")
         command(21, when="after")
-    end = time.perf_counter() + 1.5
+    # the commands' answers (1.5 s at most); a flood of unique names has no commands
+    end = time.perf_counter() + (1.5 if timed or kind == "fuzz" else 0.0)
     while time.perf_counter() < end:
         poll()
         resend()

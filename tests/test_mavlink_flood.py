@@ -26,6 +26,7 @@ from vehicle import GCS, served
 FLOODER = Path(__file__).with_name("flooder.py")
 MB = 1 << 20
 FLOOD_RATE = 60_000  # datagrams a second: 300,000 in 5 s
+UNIQUE_RATE = 100_000  # datagrams a second: 200,000 unique names in 2 to 3 s
 
 
 def rss() -> int:
@@ -73,11 +74,11 @@ def test_a_flood_of_unique_names_leaves_memory_flat(tmp_path, kind):
     with served(tmp_path, max_seconds=90) as v:
         b = v.bridge
         port = v.port
-        flood(port, kind, 20_000, 40_000)  # warm-up: the allocator's pools, the tlog buffer
+        flood(port, kind, 20_000, UNIQUE_RATE)  # warm-up: the allocator's pools, the tlog buffer
         settle(b.counters, "unused")
         gc.collect()
         before, unused0 = rss(), b.counters["unused"]
-        report = flood(port, kind, 200_000, 40_000)
+        report = flood(port, kind, 200_000, UNIQUE_RATE)
         settle(b.counters, "unused")
         gc.collect()
         rise = rss() - before
