@@ -93,7 +93,9 @@ def test_mission_upload_download_fly(tmp_path):
 
 
 def test_joystick_drives_the_manual_yaw_axis_and_loss_returns_to_hold(tmp_path):
-    with served(tmp_path) as v:
+    # 3 times real time: the stick's 0.1 s of wall time apart are 0.3 s of simulated time,
+    # well within COM_RC_LOSS_T (1 s)
+    with served(tmp_path, realtime=3.0) as v:
         g, b = GCS(v.port), v.bridge
         _take_off(g, b)
         for p, val in (("QC_MAN_THR", 0), ("QC_MAN_PITCH", 0), ("QC_MAN_ROLL", 0)):
