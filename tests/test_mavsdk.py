@@ -1,6 +1,6 @@
 """Acceptance: MAVSDK-Python 4 (the native binding, asyncio API) against `quadcosim serve`.
 
-One served vehicle (hover scenario, twice real time) and one MAVSDK instance for the whole
+One served vehicle (hover scenario, 4 times real time) and one MAVSDK instance for the whole
 module; the tests run in file order, as one session of a ground station would: discovery,
 info and telemetry on the ground, parameters, then a flight (arm, takeoff to the set
 altitude, hold, a three-waypoint mission uploaded, downloaded, flown, land, disarm).
@@ -45,7 +45,7 @@ from quadcosim.cosim.vehicle import ItemKind  # noqa: E402
 
 from vehicle import served  # noqa: E402
 
-REALTIME = 2.0  # the vehicle runs twice as fast as the wall clock; MAVSDK copes
+REALTIME = 4.0  # the vehicle runs 4 times as fast as the wall clock; MAVSDK copes
 EARTH_RADIUS = 6378137.0  # m; 1e-5 deg of latitude is about 1.11 m
 TAKEOFF_ALT = 0.7  # m above home, set through MAVSDK (the default MIS_TAKEOFF_ALT is 0.5)
 SPEED = 0.3  # m/s, QC_MIS_SPEED's default
