@@ -37,6 +37,27 @@ def cli(*args, cwd: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
+def cli_here(capsys, *args, cwd: Path) -> subprocess.CompletedProcess:
+    """``quadcosim ARGS`` in this process (``quadcosim.cli.main``, whose status is the
+    command's exit status), its output captured: for the many bad-input cases, where a
+    fresh interpreter for each would only add its start-up."""
+    import os
+
+    from quadcosim.cli import main
+
+    capsys.readouterr()
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:  # argparse's errors
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        os.chdir(here)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+
 def no_traceback(proc: subprocess.CompletedProcess) -> None:
     assert "Traceback" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
 
@@ -233,14 +254,18 @@ def test_bad_scenario_file_api(tmp_path, case):
 
 @pytest.mark.parametrize("command", ["run", "verify"])
 @pytest.mark.parametrize("case", sorted(BAD_FILES))
-def test_bad_scenario_file_exits_2(tmp_path, case, command):
+def test_bad_scenario_file_exits_2(tmp_path, capsys, case, command):
+    """In this process, but for one case of each command in a fresh interpreter."""
     text, patterns = BAD_FILES[case]
     path = tmp_path / f"{case}.toml"
     if text is not None:
         path.write_text(text)
     out = tmp_path / "out"
     extra = ["--out", out, "--no-figures", "--no-progress"] if command == "run" else []
-    proc = cli(command, path, *extra, cwd=tmp_path)
+    if case == "invalid-toml":
+        proc = cli(command, path, *extra, cwd=tmp_path)
+    else:
+        proc = cli_here(capsys, command, path, *extra, cwd=tmp_path)
     no_traceback(proc)
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert proc.stdout == ""
@@ -271,9 +296,9 @@ def test_verify_checks_every_file_before_running_any(tmp_path):
      r"be a valid list"),
     ("script.0.time=1", r".*hover\.toml: key 'script': Input should be a valid list.*"),
 ])
-def test_bad_set_exits_2(tmp_path, assignment, message):
-    proc = cli("run", SCENARIOS / "hover.toml", "--set", assignment, "--out", tmp_path / "o",
-               cwd=tmp_path)
+def test_bad_set_exits_2(tmp_path, capsys, assignment, message):
+    proc = cli_here(capsys, "run", SCENARIOS / "hover.toml", "--set", assignment, "--out",
+                    tmp_path / "o", cwd=tmp_path)
     no_traceback(proc)
     assert proc.returncode == 2
     assert re.fullmatch(f"quadcosim( run)?: {message}\n", proc.stderr), proc.stderr
