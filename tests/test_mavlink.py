@@ -12,7 +12,7 @@ from pymavlink.mavutil import mavlink  # noqa: E402
 from quadcosim.mavlink_bridge import frames
 from quadcosim.mavlink_bridge.params import encode
 
-from vehicle import GCS, served
+from vehicle import GCS, served, wait_sim
 
 ACCEPTED, DENIED = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_DENIED
 NAN = float("nan")
@@ -20,7 +20,9 @@ NAN = float("nan")
 
 @pytest.fixture(scope="module")
 def vehicle(tmp_path_factory):
-    with served(tmp_path_factory.mktemp("serve"), max_seconds=200) as v:
+    # 3 times real time: the heartbeat and the streams keep their wall-clock rates; the
+    # flight's waits count simulated seconds
+    with served(tmp_path_factory.mktemp("serve"), realtime=3.0, max_seconds=200) as v:
         gcs = GCS(v.port)
         v.gcs = gcs
         yield v
@@ -155,7 +157,7 @@ def test_arm_takeoff_offboard_setpoint_and_land(vehicle):
     hb = g.wait("HEARTBEAT", 3, cond=lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
     assert hb is not None and (hb.custom_mode >> 16) & 0xFF == 4
     assert g.wait("STATUSTEXT", 20, cond=lambda m: "Takeoff complete" in m.text) is not None
-    time.sleep(4.0)
+    wait_sim(b, 4.0)
     target = b.params.values["MIS_TAKEOFF_ALT"]
     assert b.snapshot.z == pytest.approx(target, abs=0.1)
     g.pending.clear()
@@ -176,7 +178,7 @@ def test_arm_takeoff_offboard_setpoint_and_land(vehicle):
                                              0b110111111000, NAN, 0, -0.7, 0, 0, 0, 0, 0, 0,
                                              0, 0)
     assert g.wait("STATUSTEXT", 3, cond=lambda m: "setpoint rejected" in m.text) is not None
-    time.sleep(9.0)
+    wait_sim(b, 9.0)
     s = b.snapshot
     assert s.x == pytest.approx(x0 + 0.4, abs=0.05) and s.z == pytest.approx(0.7, abs=0.03)
     # land, then the vehicle disarms by itself
