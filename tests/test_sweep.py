@@ -58,6 +58,25 @@ def cli(*args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
+def cli_here(capsys, *args, cwd: Path) -> subprocess.CompletedProcess:
+    """``quadcosim ARGS`` in this process (``quadcosim.cli.main``, whose status is the
+    command's exit status), its output captured: for bad input, where a fresh
+    interpreter for each case would only add its start-up."""
+    from quadcosim.cli import main
+
+    capsys.readouterr()
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:  # argparse's errors
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        os.chdir(here)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+
 def table(folder: Path):
     return pq.read_table(folder / "runs.parquet")
 
@@ -193,18 +212,22 @@ def test_values_reach_the_scenario_exactly(v):
      '{{ values = [0.0] }}\n', "plant.mass"),
     ('scenario = = 3', "not valid TOML"),
 ])
-def test_bad_specs_name_the_problem(tmp_path, fmu_path, text, expected):
+def test_bad_specs_name_the_problem(tmp_path, fmu_path, capsys, text, expected):
+    """The command in this process, but for invalid TOML in a fresh interpreter."""
     spec = write_spec(tmp_path, text)
     with pytest.raises(SpecError) as e:
         load_spec(spec)
     assert expected in str(e.value), e.value.lines
     assert all(line.startswith(str(spec)) for line in e.value.lines)
-    proc = cli("sweep", spec, "--out", tmp_path / "out", cwd=tmp_path)
+    if expected == "not valid TOML":
+        proc = cli("sweep", spec, "--out", tmp_path / "out", cwd=tmp_path)
+    else:
+        proc = cli_here(capsys, "sweep", spec, "--out", tmp_path / "out", cwd=tmp_path)
     assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
     assert "Traceback" not in proc.stderr
 
 
-def test_more_bad_input_is_one_line(tmp_path, fmu_path):
+def test_more_bad_input_is_one_line(tmp_path, fmu_path, capsys):
     (tmp_path / "latin1.toml").write_bytes("name = 'caf\xe9'\n".encode("latin-1"))
     spec = write_spec(tmp_path, 'scenario = "latin1.toml"\n[axes]\n'
                       '"plant.mass" = {{ values = [0.5] }}\n')
@@ -226,8 +249,9 @@ def test_more_bad_input_is_one_line(tmp_path, fmu_path):
             (["--scheduler", "not-an-address"], "--scheduler not-an-address"),
             (["--workers", "0"], "--workers must be >= 1"),
             (["--samples", "0"], "key 'samples'")]:
-        proc = cli("sweep", grid if "--samples" not in args else write_spec(tmp_path),
-                   *args, cwd=tmp_path, timeout=120)
+        proc = cli_here(capsys, "sweep",
+                        grid if "--samples" not in args else write_spec(tmp_path), *args,
+                        cwd=tmp_path)
         assert proc.returncode == 2 and expected in proc.stderr, (args, proc.stderr)
         assert "Traceback" not in proc.stderr
 
