@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -29,6 +30,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from quadcosim.mavlink_bridge import command_protocol, frames
 from quadcosim.mavlink_bridge.bridge import DISPATCH, MavlinkBridge
+from quadcosim.mavlink_bridge.links import READ_ANSWERS_BURST, READ_ANSWERS_PER_S_PER_SOURCE
 
 from vehicle import SteppedVehicle
 
@@ -231,6 +233,7 @@ def for_us(msg) -> bool:
 def test_any_value_in_any_field_is_contained_and_the_vehicle_answers(flying, msgs):
     v, b = flying, flying.bridge
     frames_ = [pack(m) for m in msgs]
+    limited = b.counters["read_limited"]
     if any(m.get_type() in ("MISSION_ITEM", "MISSION_ITEM_INT") for m in msgs):
         v.step(pack(mavlink.MAVLink_mission_count_message(1, 1, 3, 0)))  # an upload is on
     sent = v.step(*frames_) + v.step()
@@ -242,6 +245,11 @@ def test_any_value_in_any_field_is_contained_and_the_vehicle_answers(flying, msg
             assert acks(sent, m.command), f"no COMMAND_ACK for {m}"
         if m.get_type() == "PARAM_SET":
             assert of_type(sent, "PARAM_VALUE") or of_type(sent, "PARAM_ERROR"), m
+    if b.counters["read_limited"] > limited:
+        # the examples' parameter lists (one answer per parameter each) spent this
+        # source's budget of read answers (links.READ_ANSWERS_*): the read below is
+        # answered once the budget has refilled, as a ground station's retry would be
+        time.sleep(READ_ANSWERS_BURST / READ_ANSWERS_PER_S_PER_SOURCE + 0.05)
     assert_answers(v)
     if b.mode != "hold":  # back to holding, where the vehicle was
         v.step(pack(cmd(176, 1, 4, 3)))
