@@ -71,3 +71,25 @@ def motor_moments(w, l, k, b):
         M += np.cross(l * MOTOR_POSITIONS[i], [0.0, 0.0, k * w[i] ** 2])
         M += np.array([0.0, 0.0, -MOTOR_SPIN[i] * b * w[i] ** 2])
     return M
+
+
+def cli_here(capsys, *args, cwd):
+    """``quadcosim ARGS`` in this process (``quadcosim.cli.main``, whose status is the
+    command's exit status), its output captured with pytest's ``capsys``: for the many
+    bad-input cases, where a fresh interpreter for each would only add its start-up."""
+    import os
+    import subprocess
+
+    from quadcosim.cli import main
+
+    capsys.readouterr()
+    here = os.getcwd()
+    os.chdir(cwd)
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as e:  # argparse's errors
+        code = e.code if isinstance(e.code, int) else 1
+    finally:
+        os.chdir(here)
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(args, code, out.out, out.err)

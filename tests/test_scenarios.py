@@ -23,6 +23,8 @@ from quadcosim.cosim.scenario import ScenarioError, load, parse_assignment
 from quadcosim.cosim.sweep import is_sweep_spec
 from quadcosim.cosim.verify import evaluate
 
+from helpers import cli_here
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 SCENARIO_FILES = sorted(p for p in SCENARIOS.glob("*.toml") if not is_sweep_spec(p))
@@ -37,25 +39,6 @@ def cli(*args, cwd: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120, cwd=cwd)
 
 
-def cli_here(capsys, *args, cwd: Path) -> subprocess.CompletedProcess:
-    """``quadcosim ARGS`` in this process (``quadcosim.cli.main``, whose status is the
-    command's exit status), its output captured: for the many bad-input cases, where a
-    fresh interpreter for each would only add its start-up."""
-    import os
-
-    from quadcosim.cli import main
-
-    capsys.readouterr()
-    here = os.getcwd()
-    os.chdir(cwd)
-    try:
-        code = main([str(a) for a in args])
-    except SystemExit as e:  # argparse's errors
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        os.chdir(here)
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(args, code, out.out, out.err)
 
 
 def no_traceback(proc: subprocess.CompletedProcess) -> None:

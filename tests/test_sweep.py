@@ -25,6 +25,8 @@ from scipy import stats
 from quadcosim.cosim.scenario import load, parse_assignment
 from quadcosim.cosim.sweep import SpecError, Store, load_spec, run_sweep, toml_value
 
+from helpers import cli_here
+
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "scenarios" / "robust-hover.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -58,23 +60,6 @@ def cli(*args, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
 
-def cli_here(capsys, *args, cwd: Path) -> subprocess.CompletedProcess:
-    """``quadcosim ARGS`` in this process (``quadcosim.cli.main``, whose status is the
-    command's exit status), its output captured: for bad input, where a fresh
-    interpreter for each case would only add its start-up."""
-    from quadcosim.cli import main
-
-    capsys.readouterr()
-    here = os.getcwd()
-    os.chdir(cwd)
-    try:
-        code = main([str(a) for a in args])
-    except SystemExit as e:  # argparse's errors
-        code = e.code if isinstance(e.code, int) else 1
-    finally:
-        os.chdir(here)
-    out = capsys.readouterr()
-    return subprocess.CompletedProcess(args, code, out.out, out.err)
 
 
 def table(folder: Path):
