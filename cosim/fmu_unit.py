@@ -169,19 +169,13 @@ class FmuUnit:
     def setup(self, t0: float) -> None:
         from fmpy.fmi2 import (
             FMU2Slave,
-            calloc,
             fmi2Boolean,
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
             fmi2Integer,
             fmi2Real,
             fmi2ValueReference,
-            free,
         )
 
-        from quadcosim.fmu.plant import unpacked
+        from quadcosim.fmu.plant import fmi2_callbacks, unpacked
 
         md = self.md
         try:
@@ -197,11 +191,7 @@ class FmuUnit:
             if status >= 1:  # warnings and errors, for the failure's message
                 self.messages.append(" ".join(message.decode("utf-8", "replace").split()))
 
-        cb = fmi2CallbackFunctions()
-        cb.logger = fmi2CallbackLoggerTYPE(logger)
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._callbacks = cb  # kept alive while the instance exists
+        self._callbacks = cb = fmi2_callbacks(logger)  # alive while the instance is
         self._keep_library = _forget_pythonfmu_module(target)
         s = self._slave
         try:

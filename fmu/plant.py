@@ -61,6 +61,26 @@ def unpacked(fmu: str | os.PathLike, key: str | None = None) -> Path:
     return target
 
 
+def fmi2_callbacks(logger):
+    """The FMI 2 callback functions of an instance: ``logger(env, name, status, category,
+    message)`` (the FMU's formatted message, as bytes), and the C allocator. Keep the
+    returned struct alive while the instance exists."""
+    from fmpy.fmi2 import (
+        calloc,
+        fmi2CallbackAllocateMemoryTYPE,
+        fmi2CallbackFreeMemoryTYPE,
+        fmi2CallbackFunctions,
+        fmi2CallbackLoggerTYPE,
+        free,
+    )
+
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+    cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+    return cb
+
+
 def resolve(names: Iterable[str]) -> list[int]:
     """Value references of Real variables, with an error that lists the valid names."""
     out = []
@@ -93,12 +113,6 @@ class Plant:
         from fmpy.fmi1 import FMICallException
         from fmpy.fmi2 import (
             FMU2Slave,
-            calloc,
-            fmi2CallbackAllocateMemoryTYPE,
-            fmi2CallbackFreeMemoryTYPE,
-            fmi2CallbackFunctions,
-            fmi2CallbackLoggerTYPE,
-            free,
         )
 
         self._FMICallException = FMICallException
@@ -115,11 +129,7 @@ class Plant:
         def logger(env, name, status, category, message):
             self.messages.append(message.decode("utf-8", "replace"))
 
-        cb = fmi2CallbackFunctions()
-        cb.logger = fmi2CallbackLoggerTYPE(logger)
-        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        self._callbacks = cb  # keep alive while the instance exists
+        self._callbacks = cb = fmi2_callbacks(logger)  # alive while the instance is
         self._motor_vrs = resolve(MOTOR_INPUTS)
         self.time = start_time
         self._alive = False
