@@ -251,10 +251,11 @@ def _fmu_build_controller(args: argparse.Namespace) -> int:
         print("quadcosim fmu build: --sources-only is for the plant; the controller FMU is "
               "Python", file=sys.stderr)
         return 2
+    out = args.output or "Controller.fmu"
     try:
-        path = build_controller_fmu(args.output or "Controller.fmu")
+        path = build_controller_fmu(out)
     except OSError as e:
-        print(f"quadcosim fmu build: {args.output}: {e.strerror or e}", file=sys.stderr)
+        print(f"quadcosim fmu build: {out}: {e.strerror or e}", file=sys.stderr)
         return 2
     print(path)
     return 0
