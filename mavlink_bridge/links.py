@@ -33,6 +33,8 @@ TLOG_FLUSH_S = 0.05
 TLOG_IN_PER_S = 2_000
 TLOG_IN_BURST = 2_000
 SOCKET_BUFFER = 1 << 22  # SO_RCVBUF asked for (the kernel caps it at net.core.rmem_max)
+CONNECT_TRIES = 1  # tcp: one connection attempt; a refused connection is an error at once
+RECONNECT_S = 1.0  # tcp: a peer that went away is tried again at most this often
 RECEIVE_BATCH = 25  # datagrams read between two looks at the master's quiet window
 
 
@@ -75,7 +77,7 @@ class Link:
         self.conn = mavutil.mavlink_connection(url, source_system=SYSTEM_ID,
                                                source_component=COMPONENT_ID,
                                                dialect="common", robust_parsing=True,
-                                               autoreconnect=True)
+                                               autoreconnect=True, retries=CONNECT_TRIES)
         # MAVLink 2, common dialect, whatever pymavlink's global choice (MAVLINK20)
         self.conn.mav = mavlink.MAVLink(self.conn, srcSystem=SYSTEM_ID,
                                         srcComponent=COMPONENT_ID)
@@ -94,6 +96,7 @@ class Link:
             self.verifier = Verifier(signing_key, MAX_SIGNING_STREAMS)
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self._stream = bytearray()  # a byte stream's unparsed tail
+        self._next_connect = 0.0  # tcp: when a lost peer may be tried again
         self.udp_server = bool(getattr(self.conn, "udp_server", False))  # udpin: answers peers
 
     @property
@@ -107,6 +110,8 @@ class Link:
         truncated one leaves must not swallow the next (from the same peer or another)."""
         counters = self.counters
         if not self.datagrams:
+            if not self._connected():
+                return 0
             data = self.conn.recv(4096)
             if not data:
                 return 0
@@ -144,6 +149,18 @@ class Link:
                 on_frame(self, f, addr)
         return limit
 
+    def _connected(self) -> bool:
+        """A tcp: link whose peer went away (pymavlink then drops its socket) is tried
+        again on the next read at most once per RECONNECT_S: pymavlink would try on
+        every read and write, either busily or blocking the other links meanwhile."""
+        if getattr(self.conn, "port", True) is not None:
+            return True
+        now = time.monotonic()
+        if now < self._next_connect:
+            return False
+        self._next_connect = now + RECONNECT_S
+        return True
+
     def note_peer(self, addr) -> None:
         """A udpin link answers the peers it heard from (pymavlink's ``clients``): at most
         MAX_PEERS, a new one taking the place of one silent for PEER_TIMEOUT."""
@@ -173,6 +190,9 @@ class Link:
             s.timestamp = max(s.timestamp, stamp)
 
     def send(self, msg) -> None:
+        if getattr(self.conn, "port", True) is None:  # a tcp: peer gone: see _connected
+            self.counters["send_errors"] += 1
+            return
         with self.lock:
             try:
                 self.conn.mav.send(msg)

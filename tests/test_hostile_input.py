@@ -374,7 +374,8 @@ def test_a_mavlink_url_in_mavsdks_spelling_is_read_the_same():
 
 @pytest.mark.parametrize("command", ["run", "serve"])
 def test_a_link_that_cannot_be_opened_is_one_line_and_exit_1(tmp_path, command, fmu_path):
-    """tcp: to a port where nothing listens (pymavlink retries for about 2 s)."""
+    """tcp: to a port where nothing listens: one attempt, no retry (pymavlink's default
+    retries twice, a second apart, printing "Connection refused sleeping" to stdout)."""
     url = f"tcp:127.0.0.1:{_closed_port()}"
     extra = ["--stop-time", "1", "--no-figures"] if command == "run" else ["--duration", "5"]
     code, out, err = call(command, HOVER, "--mavlink", url, "--out", tmp_path / "o", *extra)
@@ -382,6 +383,7 @@ def test_a_link_that_cannot_be_opened_is_one_line_and_exit_1(tmp_path, command, 
     assert "Traceback" not in err
     assert err.splitlines() == [f"quadcosim: --mavlink {url}: cannot be opened: "
                                 "Connection refused"], err
+    assert "sleeping" not in out, out
 
 
 def test_an_unwritable_output_is_one_line(tmp_path):

@@ -66,3 +66,46 @@ def test_global_setpoint_in_offboard(tmp_path):
         g.close()
     finally:
         v.stop()
+
+
+def test_a_tcp_peer_that_goes_away_is_retried_once_a_second_without_blocking(tmp_path,
+                                                                            capfd):
+    """`--mavlink tcp:` to a ground station that closes its end and listens again later:
+    the vehicle reconnects when it is back, attempting at most once a second meanwhile
+    (neither a busy loop nor a blocking wait), and its UDP link is served throughout."""
+    import socket
+
+    udp, tcp = free_udp_port(), free_tcp_port()
+    server = socket.create_server(("127.0.0.1", tcp))
+    server.settimeout(10)
+    v = Served([f"udpout:127.0.0.1:{udp}", f"tcp:127.0.0.1:{tcp}"], tmp_path, max_seconds=60)
+    try:
+        a = GCS(udp)
+        peer, _ = server.accept()
+        peer.close()  # the ground station goes away ...
+        server.close()
+        capfd.readouterr()
+        t0 = time.monotonic()
+        for _ in range(6):  # ... and the UDP link is answered meanwhile, at once
+            sent = time.monotonic()
+            assert a.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148).result == \
+                mavlink.MAV_RESULT_ACCEPTED
+            assert time.monotonic() - sent < 0.5
+            time.sleep(0.4)
+        waited = time.monotonic() - t0
+        attempts = capfd.readouterr().out.count("Attempting reconnect")
+        assert 1 <= attempts <= waited + 2, (attempts, waited)
+        server = socket.create_server(("127.0.0.1", tcp))  # back
+        server.settimeout(5)
+        peer, _ = server.accept()
+        peer.settimeout(5)
+        data = b""
+        end = time.monotonic() + 5
+        while b"\xfd" not in data and time.monotonic() < end:
+            data += peer.recv(4096)  # MAVLink 2 frames flow again
+        assert b"\xfd" in data
+        peer.close()
+        a.close()
+    finally:
+        server.close()
+        v.stop()
