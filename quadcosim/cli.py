@@ -489,6 +489,35 @@ def _verify(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    if args.workers is not None and args.scheduler:
+        print("quadcosim: sweep: --workers is for the local pool; a --scheduler's cluster "
+              "has its own workers", file=sys.stderr)
+        return 2
+    # SIGTERM stops a sweep as Ctrl-C does (the pool stopped, what is done kept and its
+    # table written), then ends with 128 + SIGTERM; a second one during the writing waits
+    terms: list[int] = []
+
+    def on_term(signum, _frame):
+        terms.append(signum)
+        if len(terms) == 1:
+            raise KeyboardInterrupt
+
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        return _sweep_in(args, terms)
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+def _sweep_stop(terms: list[int]) -> tuple[str, int]:
+    """How an interrupted sweep ends: its message's opening and its exit status."""
+    return ("stopped by SIGTERM", 128 + signal.SIGTERM) if terms else ("interrupted", 130)
+
+
+def _sweep_in(args: argparse.Namespace, terms: list[int]) -> int:
     from quadcosim.cosim.sweep import (
         SpecError,
         SweepInterrupted,
@@ -497,10 +526,6 @@ def _sweep(args: argparse.Namespace) -> int:
         run_sweep,
     )
 
-    if args.workers is not None and args.scheduler:
-        print("quadcosim: sweep: --workers is for the local pool; a --scheduler's cluster "
-              "has its own workers", file=sys.stderr)
-        return 2
     try:
         sweep = load_spec(args.spec, seed=args.seed, samples=args.samples)
         out = args.out or f"results/sweeps/{sweep.name}"
@@ -517,13 +542,15 @@ def _sweep(args: argparse.Namespace) -> int:
         return 2
     except SweepInterrupted as e:
         o = e.output
-        print(f"interrupted: {len(o.rows)} of {o.summary['planned']} runs done (kept in "
+        how, code = _sweep_stop(terms)
+        print(f"{how}: {len(o.rows)} of {o.summary['planned']} runs done (kept in "
               f"{out}); run the same command again to do the rest", file=sys.stderr)
-        return 130
+        return code
     except KeyboardInterrupt:  # before the runs started, or while the files were written
-        print("interrupted; the runs done are kept: run the same command again",
+        how, code = _sweep_stop(terms)
+        print(f"{how}; the runs done are kept: run the same command again",
               file=sys.stderr)
-        return 130
+        return code
     s = output.summary
     rate = s["success_rate"]
     print(f"{output.executed} runs done, {output.reused} found done in {out}; "

@@ -445,6 +445,38 @@ def _pgid(pid: int) -> int | None:
         return None
 
 
+def test_sigterm_to_the_sweep_alone_stops_its_pool_and_keeps_what_is_done(small, tmp_path):
+    """SIGTERM to the sweep's process only (as a process manager or a CI timeout sends
+    it): its workers and fork server do not outlive it, the runs done and their table are
+    kept, and it ends with 128 + SIGTERM and one line saying so."""
+    spec = write_spec(tmp_path, SMALL.replace("samples = 6", "samples = 30"))
+    total = len(load_spec(spec).runs)
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "quadcosim.cli", "sweep", str(spec), "--out", str(out),
+            "--workers", "2", "--no-progress", "--no-figures"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path, start_new_session=True)
+    log = out / "runs.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and len(log.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.01)
+    import psutil
+
+    group = [p for p in psutil.process_iter(["pid"]) if _pgid(p.pid) == proc.pid]
+    assert len(group) >= 3  # the sweep, the fork server, workers
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, stdout + stderr
+    assert "stopped by SIGTERM" in stderr and "Traceback" not in stderr, stderr
+    gone, alive = psutil.wait_procs(group, timeout=10)
+    assert not alive, f"left behind: {alive}"
+    done = jsonl_keys(out)
+    assert 3 <= len(done) < total
+    assert len(table(out)) == len(done)
+
+
 def test_a_torn_last_line_is_redone_once(small, tmp_path):
     sweep, folder, _ = small
     import shutil
