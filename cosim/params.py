@@ -94,6 +94,12 @@ def specs(gains: Mapping[str, float]) -> list[ParamSpec]:
                   "Geofence: largest height above home [m] (0: none)"),
         ParamSpec("RTL_RETURN_ALT", REAL32, 0.5, 0.05, 100.0,
                   "Return: the height above home it climbs to first, if lower [m]"),
+        ParamSpec("RTL_TYPE", INT32, 0, 0, 1,
+                  "Return destination: 0 the closest of home and the rally points, 1 the "
+                  "closest rally point (home if none); direct path, lands there", (0, 1)),
+        ParamSpec("COM_DISARM_LAND", REAL32, 1.0, -1.0, 20.0,
+                  "Disarm this long after the landing detector sees the ground [s] (0 or "
+                  "less: stay armed)"),
         ParamSpec("MPC_XY_VEL_MAX", REAL32, 5.0, 0.01, 20.0,
                   "Largest horizontal speed of a leg (mission, go to, return, orbit) [m/s]"),
         ParamSpec("CAL_GYRO0_ID", INT32, 1310988, 0, 2**31 - 1,

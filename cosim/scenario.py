@@ -410,6 +410,77 @@ class MissionSection(_Strict):
 
 
 
+Coordinate = Annotated[float, Field(ge=-veh.MAX_RANGE, le=veh.MAX_RANGE, allow_inf_nan=False)]
+
+
+class FencePolygonSection(_Strict):
+    """A polygon zone: its vertices (x, y) [m] in order, at least three."""
+
+    inclusion: bool = True
+    vertices: list[tuple[Coordinate, Coordinate]] = Field(min_length=3)
+
+    @model_validator(mode="after")
+    def _zone(self):
+        why = self.zone().problem()
+        if why:
+            raise ValueError(why)
+        return self
+
+    def zone(self) -> veh.FenceZone:
+        return veh.FenceZone(self.inclusion, tuple((x, y) for x, y in self.vertices))
+
+
+class FenceCircleSection(_Strict):
+    """A circle zone: its centre (x, y) and radius [m]."""
+
+    inclusion: bool = True
+    x: Coordinate
+    y: Coordinate
+    radius: Annotated[float, Field(gt=0, le=veh.FENCE_RADIUS_MAX, allow_inf_nan=False)]
+
+    @model_validator(mode="after")
+    def _zone(self):
+        why = self.zone().problem()
+        if why:
+            raise ValueError(why)
+        return self
+
+    def zone(self) -> veh.FenceZone:
+        return veh.FenceZone(self.inclusion, center=(self.x, self.y), radius=self.radius)
+
+
+class FenceSection(_Strict):
+    """``[fence]``: the geofence's zones (with GF_MAX_HOR_DIST, GF_MAX_VER_DIST in
+    [params]); a breach takes GF_ACTION."""
+
+    polygons: list[FencePolygonSection] = []
+    circles: list[FenceCircleSection] = []
+
+    @model_validator(mode="after")
+    def _some(self):
+        if not self.polygons and not self.circles:
+            raise ValueError("a [fence] needs polygons or circles")
+        return self
+
+    def build(self) -> veh.Fence:
+        return veh.Fence(tuple(z.zone() for z in (*self.polygons, *self.circles)))
+
+
+class RallyPointSection(_Strict):
+    x: Coordinate
+    y: Coordinate
+    z: Annotated[float, Field(ge=0, le=veh.MAX_ALT, allow_inf_nan=False)] = 0.0
+
+
+class RallySection(_Strict):
+    """``[rally]``: points a return may land at (RTL_TYPE)."""
+
+    points: list[RallyPointSection] = Field(min_length=1)
+
+    def build(self) -> list[tuple[float, float, float]]:
+        return [(p.x, p.y, p.z) for p in self.points]
+
+
 class Expect(_Strict):
     """Pass/fail criteria that ``quadcosim verify`` checks."""
 
@@ -481,6 +552,8 @@ class Scenario(_Strict):
     disturbance: DisturbanceSection = DisturbanceSection()
     script: list[ScriptEvent] = []
     mission: MissionSection | None = None
+    fence: FenceSection | None = None
+    rally: RallySection | None = None
     params: dict[str, float] = {}
     expect: Expect | None = None
     units: dict[Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")], UnitSection] = {}
@@ -510,9 +583,10 @@ class Scenario(_Strict):
     # ---- the vehicle ---------------------------------------------------------------
     @property
     def has_vehicle(self) -> bool:
-        """Whether a vehicle unit flies the scenario: it has a [mission], [params] or a
-        script command."""
-        return self.mission is not None or bool(self.params) or \
+        """Whether a vehicle unit flies the scenario: it has a [mission], [fence], [rally],
+        [params] or a script command."""
+        return self.mission is not None or self.fence is not None or \
+            self.rally is not None or bool(self.params) or \
             any(ev.command is not None for ev in self.script)
 
     def vehicle_problems(self) -> list[tuple[str, str]]:
@@ -601,6 +675,8 @@ class Scenario(_Strict):
             hold=(r.x, r.y, r.z, r.psi) if flying else None,
             modes=c.modes.model_dump(), manual=c.manual.model_dump(),
             mission=self.mission.build() if self.mission else (),
+            fence=self.fence.build() if self.fence else veh.Fence(),
+            rally=self.rally.build() if self.rally else (),
             on_gains=lambda g: controller.set_gains(gains_from_mapping(g)))
         controller.armed = flying
         conns += [(f"plant.{v}", f"vehicle.{v}") for v in VehicleUnit.INPUTS]

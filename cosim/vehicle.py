@@ -27,7 +27,7 @@ import inspect
 import math
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum
 
 from .controller import AXES
@@ -51,7 +51,7 @@ MAX_ALT = 100.0
 TAKEOFF_MIN, TAKEOFF_MAX = 0.05, 20.0
 #: The landing detector: below this height [m] and slower than this vertically [m/s] ...
 GROUND_Z, GROUND_VZ = 0.01, 0.05
-#: ... for this long [s]
+#: ... for COM_DISARM_LAND (then disarmed), or, if that is 0 or less, this long [s]
 LAND_DETECT_S = 1.0
 #: A takeoff (and the climb of a return) is complete within this of its altitude [m]
 ALT_REACHED = 0.05
@@ -65,6 +65,11 @@ MAX_YAW = 100.0
 ORBIT_RADIUS = (0.1, 100.0)
 #: The command log keeps this many entries (the rest are counted)
 LOG_SIZE = 2000
+#: Geofence circles' radii [m] at most
+FENCE_RADIUS_MAX = 2 * MAX_RANGE
+#: RTL_TYPE: return to the closest of home and the rally points, or to the closest rally
+#: point (home if there is none)
+RTL_CLOSEST, RTL_RALLY = 0, 1
 
 
 class FlightMode(Enum):
@@ -171,6 +176,93 @@ def denied(reason: str) -> CommandResult:
     return CommandResult(False, reason)
 
 
+@dataclass(frozen=True)
+class FenceZone:
+    """A geofence zone in the paper's frame: a polygon (``vertices``, (x, y) [m], at least
+    three, not self-intersecting) or a circle (``center`` (x, y) and ``radius`` [m]). An
+    inclusion zone is where the vehicle may fly, an exclusion zone where it may not."""
+
+    inclusion: bool
+    vertices: tuple[tuple[float, float], ...] = ()
+    center: tuple[float, float] | None = None
+    radius: float = 0.0
+
+    @property
+    def is_circle(self) -> bool:
+        return self.center is not None
+
+    def contains(self, x: float, y: float) -> bool:
+        """Whether (x, y) is inside: a circle strictly within its radius, a polygon by the
+        crossing-number test (PNPOLY, as PX4's geofence does it)."""
+        if self.center is not None:
+            cx, cy = self.center
+            return (x - cx) ** 2 + (y - cy) ** 2 < self.radius ** 2
+        inside = False
+        v = self.vertices
+        xj, yj = v[-1]
+        for xi, yi in v:
+            if (yi > y) != (yj > y) and x < (xj - xi) * (y - yi) / (yj - yi) + xi:
+                inside = not inside
+            xj, yj = xi, yi
+        return inside
+
+    def problem(self) -> str | None:
+        """Why the vehicle would refuse the zone, or None."""
+        if self.center is not None:
+            if self.vertices:
+                return "a zone is a polygon or a circle, not both"
+            if not all(math.isfinite(c) for c in self.center):
+                return "circle centre not finite"
+            if math.hypot(*self.center) > MAX_RANGE:
+                return f"circle centre more than {MAX_RANGE:g} m away"
+            if not (math.isfinite(self.radius) and 0 < self.radius <= FENCE_RADIUS_MAX):
+                return f"circle radius {self.radius:g} m outside (0, {FENCE_RADIUS_MAX:g}]"
+            return None
+        if len(self.vertices) < 3:
+            return f"a polygon needs at least 3 vertices, got {len(self.vertices)}"
+        for i, (x, y) in enumerate(self.vertices):
+            if not (math.isfinite(x) and math.isfinite(y)):
+                return f"vertex {i} not finite"
+            if math.hypot(x, y) > MAX_RANGE:
+                return f"vertex {i} more than {MAX_RANGE:g} m away"
+        return None
+
+
+@dataclass(frozen=True)
+class Fence:
+    """The geofence: its zones, and the fence return point (kept and reported, not flown
+    to: PX4 stores it and does not use it either)."""
+
+    zones: tuple[FenceZone, ...] = ()
+    return_point: tuple[float, float, float] | None = None
+
+    def inside(self, x: float, y: float) -> bool:
+        """Inside every inclusion zone and outside every exclusion zone (PX4's
+        Geofence::isInsidePolygonOrCircle; no zones: anywhere)."""
+        return all(z.contains(x, y) is z.inclusion for z in self.zones)
+
+    def problem(self) -> str | None:
+        for i, z in enumerate(self.zones):
+            why = z.problem() if isinstance(z, FenceZone) else "not a fence zone"
+            if why:
+                return f"zone {i}: {why}"
+        r = self.return_point
+        if r is not None and not (all(math.isfinite(c) for c in r)
+                                  and math.hypot(r[0], r[1]) <= MAX_RANGE):
+            return "return point not finite or out of range"
+        return None
+
+
+def rally_problem(points) -> str | None:
+    """Why the vehicle would refuse rally points ((x, y, z) [m]), or None."""
+    for i, p in enumerate(points):
+        if len(p) != 3 or not all(isinstance(c, int | float) and math.isfinite(c) for c in p):
+            return f"rally point {i}: not three finite numbers"
+        if math.hypot(p[0], p[1]) > MAX_RANGE or not 0.0 <= p[2] <= MAX_ALT:
+            return f"rally point {i}: out of range"
+    return None
+
+
 @dataclass
 class Pending:
     """A submitted command; ``result`` (and ``t``) once applied."""
@@ -199,7 +291,8 @@ class Event:
 #: the joystick and heartbeats arrive many times a second and are not logged.
 COMMANDS = ("arm", "disarm", "takeoff", "land", "rtl", "hold", "goto", "mission", "mode",
             "set_mission", "clear_mission", "set_current", "setpoint", "manual_control",
-            "axes", "param", "speed", "heartbeat", "orbit", "set_home")
+            "axes", "param", "speed", "heartbeat", "orbit", "set_home", "set_fence",
+            "clear_fence", "set_rally", "clear_rally")
 UNLOGGED = frozenset({"setpoint", "manual_control", "heartbeat"})
 
 
@@ -214,6 +307,8 @@ class VehicleUnit:
     hold : the point (x, y, z, psi) held at the start; None: where the vehicle is
     modes, manual : the start values of the controller's section 4.1 inputs
     mission : a stored mission (flown on the "mission" command)
+    fence : the geofence's zones (with GF_MAX_HOR_DIST, GF_MAX_VER_DIST)
+    rally : rally points (x, y, z) [m], where a return may land (RTL_TYPE)
     on_gains : called with the gains (flat names) when a gain parameter is set
     """
 
@@ -231,6 +326,8 @@ class VehicleUnit:
                  modes: Mapping[str, str] | None = None,
                  manual: Mapping[str, float] | None = None,
                  mission: Iterable[MissionItem] = (),
+                 fence: Fence = Fence(),
+                 rally: Iterable[tuple[float, float, float]] = (),
                  on_gains: Callable[[dict[str, float]], None] | None = None,
                  name: str = "vehicle"):
         self.name = name
@@ -246,6 +343,11 @@ class VehicleUnit:
             why = item.problem()
             if why:
                 raise ValueError(f"mission item {i}: {why}")
+        self._initial_fence = fence
+        self._initial_rally = [tuple(float(c) for c in p) for p in rally]
+        why = fence.problem() or rally_problem(self._initial_rally)
+        if why:
+            raise ValueError(why)
         self.inputs = [0.0] * len(self.INPUTS)
         self.outputs = [0.0] * len(self.OUTPUTS)
         self._pending: deque[Pending] = deque()
@@ -279,6 +381,10 @@ class VehicleUnit:
         self._link_t: float | None = None  # the last ground station heartbeat
         self._link_lost = False
         self._fence_breached = False
+        self.fence: Fence = self._initial_fence
+        self.rally: list[tuple[float, float, float]] = list(self._initial_rally)
+        self._rtl_dest: tuple[float, float] = (0.0, 0.0)  # where a return lands
+        self._landed_at: float | None = None  # when the landing detector saw the ground
         self._started = False
         #: every logged command: {"t", "command", "args", "accepted", "reason"}
         self.log: list[dict] = []
@@ -375,6 +481,8 @@ class VehicleUnit:
           to the circle around (x, y) at height z (None: here), then round it at speed
           (None: QC_MIS_SPEED), clockwise seen from above unless told otherwise;
         - ``set_home(x=None, y=None)``: home (where a return lands) moves there (None: here);
+        - ``set_fence(fence)`` (a :class:`Fence`), ``clear_fence()``; ``set_rally(points)``
+          ((x, y, z) each), ``clear_rally()``;
         - ``param(name, value)``, ``speed(speed)``, ``heartbeat()`` (of a ground station).
         """
         if command not in COMMANDS:
@@ -659,6 +767,40 @@ class VehicleUnit:
         self.home = (x, y, 0.0)
         return OK
 
+    def _cmd_set_fence(self, fence: Fence) -> CommandResult:
+        """A new geofence; in flight with a fence action, refused if the vehicle is not
+        inside it (as PX4 refuses it)."""
+        why = fence.problem() if isinstance(fence, Fence) else "not a fence"
+        if why:
+            return denied(f"Geofence rejected: {why}")
+        x, y, _ = self.position
+        if self.params.values["GF_ACTION"] != ACTION_NONE and \
+                self.landed is not LandedState.ON_GROUND and not fence.inside(x, y):
+            return denied("Geofence invalid, doesn't contain current vehicle position")
+        self.fence = fence
+        self._fence_breached = False
+        return OK
+
+    def _cmd_clear_fence(self) -> CommandResult:
+        self.fence = Fence()
+        self._fence_breached = False
+        return OK
+
+    def _cmd_set_rally(self, points: Iterable[tuple[float, float, float]]) -> CommandResult:
+        try:
+            points = [tuple(float(c) for c in p) for p in points]
+        except (TypeError, ValueError):
+            return denied("Rally points rejected: not numbers")
+        why = rally_problem(points)
+        if why:
+            return denied(f"Rally points rejected: {why}")
+        self.rally = points
+        return OK
+
+    def _cmd_clear_rally(self) -> CommandResult:
+        self.rally = []
+        return OK
+
     def _cmd_heartbeat(self) -> CommandResult:
         self._link_t = self.t
         if self._link_lost:
@@ -734,11 +876,27 @@ class VehicleUnit:
         self._target = None
         self.landed = LandedState.LANDING
 
+    def _return_destination(self) -> tuple[int | None, tuple[float, float]]:
+        """Where a return lands, by RTL_TYPE (PX4's numbering): 0, the closest of home and
+        the rally points; 1, the closest rally point (home if there is none). Returns
+        (the rally point's index or None for home, (x, y))."""
+        x, y, _ = self.position
+        home = (None, self.home[:2])
+        rally = [(i, (p[0], p[1])) for i, p in enumerate(self.rally)]
+        if int(self.params.values["RTL_TYPE"]) == RTL_RALLY:
+            choices = rally or [home]
+        else:
+            choices = [home, *rally]
+        return min(choices, key=lambda c: math.hypot(c[1][0] - x, c[1][1] - y))
+
     def _start_return(self) -> None:
-        """Return to launch: climb to RTL_RETURN_ALT if lower, fly home, land there."""
+        """Return: climb to RTL_RETURN_ALT if lower, fly to home or a rally point
+        (RTL_TYPE), land there."""
         _, _, z = self.position
         alt = max(z, self.params.values["RTL_RETURN_ALT"])
-        self._text("Returning to launch")
+        which, self._rtl_dest = self._return_destination()
+        self._text("Returning to launch" if which is None else
+                   f"Returning to rally point {which}")
         x, y, _ = self.position
         if z < alt - ALT_REACHED:
             self._rtl_phase = "climb"
@@ -748,7 +906,7 @@ class VehicleUnit:
 
     def _return_leg(self, alt: float) -> None:
         self._rtl_phase = "return"
-        hx, hy, _ = self.home
+        hx, hy = self._rtl_dest
         self._leg((hx, hy, alt), self.params.values["QC_MIS_SPEED"], self.psi)
 
     def _item_speed(self, item: MissionItem) -> float:
@@ -834,7 +992,7 @@ class VehicleUnit:
             if math.dist(self.position, target) <= self.params.values["QC_ACC_RAD"] and \
                     math.hypot(vx, vy) < SETTLED_SPEED:
                 self._rtl_phase = "land"
-                self._start_descent(at=self.home[:2])
+                self._start_descent(at=self._rtl_dest)
 
     # ---- the commander ---------------------------------------------------------------
     def _logic(self, t: float) -> None:
@@ -854,11 +1012,19 @@ class VehicleUnit:
                 self._ref = target
         elif descending:
             if on_ground:
+                # COM_DISARM_LAND > 0: disarmed once on the ground that long; else landed
+                # after LAND_DETECT_S, and armed still
                 if self._ground_since is None:
                     self._ground_since = t
-                elif t - self._ground_since >= LAND_DETECT_S:
+                held, delay = t - self._ground_since, self.params.values["COM_DISARM_LAND"]
+                if delay > 0 and held >= delay:
                     self.landed = LandedState.ON_GROUND
                     self._disarm("Landing detected, disarmed")
+                    self._set_mode(FlightMode.HOLD)
+                elif delay <= 0 and held >= LAND_DETECT_S:
+                    self.landed = LandedState.ON_GROUND
+                    self._ground_since = None
+                    self._text("Landing detected")
                     self._set_mode(FlightMode.HOLD)
             else:
                 self._ground_since = None
@@ -911,12 +1077,16 @@ class VehicleUnit:
             self._failsafe(action, "Data link lost")
 
     def _check_fence(self, x: float, y: float, z: float) -> None:
+        """Breached: beyond GF_MAX_HOR_DIST from home or GF_MAX_VER_DIST above it (each 0:
+        none), or outside the fence's zones (:meth:`Fence.inside`); the action is
+        GF_ACTION's, once per breach."""
         v = self.params.values
         hor, ver = v["GF_MAX_HOR_DIST"], v["GF_MAX_VER_DIST"]
-        if hor <= 0 and ver <= 0:
+        if hor <= 0 and ver <= 0 and not self.fence.zones:
             return
         hx, hy, hz = self.home
-        out = (hor > 0 and math.hypot(x - hx, y - hy) > hor) or (ver > 0 and z - hz > ver)
+        out = (hor > 0 and math.hypot(x - hx, y - hy) > hor) or (ver > 0 and z - hz > ver) \
+            or not self.fence.inside(x, y)
         if out and not self._fence_breached:
             self._fence_breached = True
             self._failsafe(int(v["GF_ACTION"]), "Geofence breached")
@@ -958,7 +1128,8 @@ class VehicleUnit:
             "armed": self.armed, "mode": self.mode.value, "landed": self.landed.value,
             "position": [x, y, z], "home": list(self.home),
             "distance_from_home": math.hypot(x - hx, y - hy),
-            "mission_items": len(self.mission),
+            "mission_items": len(self.mission), "fence_zones": len(self.fence.zones),
+            "rally_points": len(self.rally),
             "reached": [{"seq": s, "t": t} for s, t in self.reached],
             "commands": self.log, "commands_not_logged": self.log_dropped,
             "texts": self.texts,
@@ -995,13 +1166,13 @@ def _plain(v):
     """A command's argument as JSON can hold it."""
     if isinstance(v, Enum):
         return v.value
-    if isinstance(v, MissionItem):
-        return {k: _plain(getattr(v, k)) for k in ("x", "y", "z", "kind", "loiter",
-                                                     "acceptance_radius", "speed", "yaw")}
+    if isinstance(v, MissionItem | Fence | FenceZone):
+        return {f.name: _plain(getattr(v, f.name)) for f in fields(v)}
     if isinstance(v, list | tuple):
         return [_plain(x) for x in v]
     return v
 
 
-__all__ = ["AXES", "COMMANDS", "CommandResult", "Event", "FlightMode", "ItemKind",
+__all__ = ["AXES", "COMMANDS", "CommandResult", "Event", "Fence", "FenceZone", "FlightMode",
+           "ItemKind",
            "LandedState", "MANUAL_MODES", "MissionItem", "Pending", "VehicleUnit"]

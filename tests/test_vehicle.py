@@ -22,7 +22,7 @@ import pytest
 from quadcosim.cosim.master import Master
 from quadcosim.cosim.run import COLUMNS, Recorder, run_scenario
 from quadcosim.cosim.scenario import Expect, ScenarioError, load, loads
-from quadcosim.cosim.vehicle import FlightMode, ItemKind, LandedState, MissionItem
+from quadcosim.cosim.vehicle import Fence, FenceZone, FlightMode, ItemKind, LandedState, MissionItem
 from quadcosim.cosim.verify import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -611,6 +611,145 @@ def test_geofence_height(fmu_path):
     assert max(f.d["z"]) < 1.0
 
 
+# the zones of the fence tests, as [fence] text, and where the vehicle breaches each when
+# it flies from home along +x at y = 0, worked out by hand from the geometry: the square
+# |x|, |y| < 0.5 (inclusion: out from x >= 0.5), the square 0.6 < x < 1.0 (exclusion: in
+# from x > 0.6), the circle of radius 0.5 around home (out from x >= 0.5) and the circle
+# of radius 0.4 around (1.0, 0) (in from x > 0.6)
+ZONES = {
+    "inclusion polygon": ("polygons = [{ inclusion = true, vertices = [[-0.5, -0.5], "
+                          "[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]] }]", 0.5),
+    "exclusion polygon": ("polygons = [{ inclusion = false, vertices = [[0.6, -0.5], "
+                          "[1.0, -0.5], [1.0, 0.5], [0.6, 0.5]] }]", 0.6),
+    "inclusion circle": ("circles = [{ inclusion = true, x = 0.0, y = 0.0, radius = 0.5 }]",
+                         0.5),
+    "exclusion circle": ("circles = [{ inclusion = false, x = 1.0, y = 0.0, radius = 0.4 }]",
+                         0.6),
+}
+
+
+@pytest.mark.parametrize("zone", list(ZONES))
+@pytest.mark.parametrize("action", [1, 2, 3, 5])
+def test_a_breach_of_each_zone_kind_takes_the_action_of_GF_ACTION(zone, action, fmu_path):
+    body, edge = ZONES[zone]
+    f = fly(UP + f"\n[params]\nGF_ACTION = {action}\n\n[fence]\n{body}\n", fmu_path,
+            (4.0, "goto", {"x": 1.2, "y": 0.0, "z": 0.5}),
+            stop_time={1: 10.0, 2: 20.0, 3: 22.0, 5: 14.0}[action])
+    d = f.d
+    k = f.k_of(f.text_time("Geofence breached"))
+    # the first recorded point past the zone's edge (y stays 0 within a millimetre)
+    first = next(j for j in range(len(d["x"])) if d["x"][j] > edge)
+    assert k == first and abs(d["y"][k]) < 1e-3
+    if action == 1:  # a warning (once per breach: it goes straight through): it flies on
+        assert sum("Geofence breached" in t for t in f.texts()) == 1
+        assert set(d["flight_mode"][k:]) == {MODES.index(FlightMode.HOLD)}
+        assert d["x_ref"][-1] == pytest.approx(1.2, abs=1e-9)
+    elif action == 2:  # holds where each breach was seen (it overshoots: it was moving,
+        # and may leave the zone and breach again)
+        for b in [f.k_of(e["t"]) for e in f.vehicle.texts if "Geofence" in e["text"]]:
+            assert f.mode_at(b) is FlightMode.HOLD and d["x_ref"][b] == d["x"][b]
+        assert d["x_ref"][-1] == d["x"][b] and abs(d["x"][-1] - d["x"][b]) < 0.05
+    elif action == 3:  # home (no rally points) and down
+        assert f.mode_at(k) is FlightMode.RTL and not f.vehicle.armed
+        assert math.hypot(d["x"][-1], d["y"][-1]) < 0.05 and d["z"][-1] == 0.0
+    else:  # down where it is
+        assert f.mode_at(k) is FlightMode.LAND and not f.vehicle.armed
+        assert edge < d["x"][-1] < 1.15 and d["z"][-1] == 0.0
+
+
+def test_the_fence_is_inside_every_inclusion_zone_and_outside_every_exclusion_zone():
+    # an L-shaped (concave) polygon: the unit square less its top-right quarter
+    ell = FenceZone(True, ((0, 0), (1, 0), (1, 0.5), (0.5, 0.5), (0.5, 1), (0, 1)))
+    assert ell.contains(0.25, 0.75) and ell.contains(0.75, 0.25)
+    assert not ell.contains(0.75, 0.75)  # the notch
+    assert not ell.contains(1.5, 0.25) and not ell.contains(-0.1, 0.5)
+    circle = FenceZone(True, center=(2.0, 0.0), radius=1.5)
+    hole = FenceZone(False, center=(0.25, 0.25), radius=0.1)
+    fence = Fence((ell, circle, hole))
+    assert fence.inside(0.75, 0.25)  # in both inclusion zones, out of the hole
+    assert not fence.inside(0.25, 0.75)  # in the L, not in the circle (x < 0.5)
+    assert not fence.inside(0.25, 0.25)  # in both, but in the hole
+    assert not fence.inside(3.0, 0.0)  # in the circle only
+    assert Fence().inside(1e3, -1e3)  # no zones: anywhere
+    assert FenceZone(True, ((0, 0), (1, 0))).problem().startswith("a polygon needs at least 3")
+    assert FenceZone(False, center=(0, 0), radius=0.0).problem().startswith("circle radius")
+
+
+def test_a_zone_and_the_distance_from_home_together(fmu_path):
+    # the larger inclusion circle lets it go to 0.9 m; GF_MAX_HOR_DIST = 0.7 stops it first
+    f = fly(UP + "\n[params]\nGF_MAX_HOR_DIST = 0.7\n\n[fence]\ncircles = [{ x = 0.0, "
+            "y = 0.0, radius = 0.9 }]\n", fmu_path,
+            (4.0, "goto", {"x": 1.2, "y": 0.0, "z": 0.5}), stop_time=9.0)
+    k = f.k_of(f.text_time("Geofence breached: holding"))
+    assert k == next(j for j in range(len(f.d["x"])) if f.d["x"][j] > 0.7)
+
+
+def test_a_fence_that_leaves_the_vehicle_outside_is_refused_in_flight(fmu_path):
+    away = Fence((FenceZone(True, center=(5.0, 5.0), radius=1.0),))
+    f = Flight(UP, fmu_path, stop_time=6.0)
+    f.at(0.2, "set_fence", fence=away)  # on the ground: taken
+    f.at(4.0, "set_fence", fence=away)  # in the air, outside it: refused
+    f.at(4.5, "param", name="GF_ACTION", value=0)
+    f.at(5.0, "set_fence", fence=away)  # no fence action: taken
+    f.run()
+    ground, air, _, no_action = (p.result for p in f.pending)
+    assert ground.accepted and no_action.accepted
+    assert not air.accepted and air.reason == ("Geofence invalid, doesn't contain current "
+                                               "vehicle position")
+    assert f.vehicle.fence == away
+
+
+@pytest.mark.parametrize("rtl_type,goto_x,land_x", [
+    (0, 1.2, 1.5),  # the rally point (0.3 m away) is closer than home (1.2 m)
+    (0, 0.3, 0.0),  # home (0.3 m) is closer than the rally point (1.2 m)
+    (1, 0.3, 1.5),  # a rally point whenever there is one
+])
+def test_a_return_lands_at_the_closest_of_home_and_the_rally_points(rtl_type, goto_x, land_x,
+                                                                    fmu_path):
+    text = UP + f"""
+[params]
+RTL_TYPE = {rtl_type}
+
+[rally]
+points = [{{ x = 1.5, y = 0.0, z = 0.5 }}, {{ x = -3.0, y = 2.0 }}]
+"""
+    f = fly(text, fmu_path, (4.0, "goto", {"x": goto_x, "y": 0.0, "z": 0.5}),
+            (9.0, "rtl", {}), stop_time=24.0)
+    assert ("Returning to launch" if land_x == 0.0 else "Returning to rally point 0") \
+        in f.texts()
+    assert not f.vehicle.armed and f.d["z"][-1] == 0.0
+    assert math.dist((f.d["x"][-1], f.d["y"][-1]), (land_x, 0.0)) < 0.05
+
+
+@pytest.mark.parametrize("delay", [3.0, -1.0])
+def test_COM_DISARM_LAND_disarms_that_long_after_touchdown_or_never(delay, fmu_path):
+    text = UP + f"""
+[params]
+COM_DISARM_LAND = {delay}
+
+[[script]]
+time = 5.0
+command = "land"
+"""
+    f = fly(text, fmu_path, stop_time=14.0)
+    d = f.d
+    # independent: the first point from which the plant stays on the ground (z < 0.01 and
+    # |vz| < 0.05)
+    k_ground = next(k for k in range(f.k_of(5.0), len(d["time"]))
+                    if all(d["z"][j] < 0.01 and abs(d["vz"][j]) < 0.05
+                           for j in range(k, len(d["time"]))))
+    if delay > 0:
+        t_dis = f.text_time("Landing detected, disarmed")
+        assert t_dis - d["time"][k_ground] == pytest.approx(delay, abs=T + 1e-9)
+        assert d["armed"][f.k_of(t_dis) - 1] == 1.0 and d["armed"][f.k_of(t_dis)] == 0.0
+    else:  # landed after a second, armed still
+        t_landed = f.text_time("Landing detected")
+        assert t_landed - d["time"][k_ground] == pytest.approx(1.0, abs=T + 1e-9)
+        assert f.vehicle.armed and d["armed"][-1] == 1.0
+        assert f.vehicle.landed is LandedState.ON_GROUND
+        assert not any("disarmed" in t for t in f.texts())
+
+
 # ---- refusals ---------------------------------------------------------------------------
 
 def test_disarm_in_the_air_is_refused_in_the_summary(fmu_path, tmp_path):
@@ -768,6 +907,37 @@ BAD_MISSION = [
      "key 'mission.speed': Input should be greater than or equal to 0.01 (got -2)"),
     ("items = [[1.0, 0.5, 1.0]]", "key 'mission.items.0': Input should be a valid dictionary"),
 ]
+
+
+BAD_FENCE = [
+    ("[fence]\npolygons = [{ vertices = [[0, 0], [1, 0]] }]",
+     "key 'fence.polygons.0.vertices': List should have at least 3 items after validation"),
+    ("[fence]\npolygons = [{ vertices = [[0, 0], [1, 0], [nan, 1]] }]",
+     "key 'fence.polygons.0.vertices.2.0': Input should be a finite number (got nan)"),
+    ("[fence]\npolygons = [{ vertices = [[0, 0], [1, 0], [1, 2, 3]] }]",
+     "key 'fence.polygons.0.vertices.2': Tuple should have at most 2 items"),
+    ("[fence]\ncircles = [{ x = 0, y = 0, radius = -1 }]",
+     "key 'fence.circles.0.radius': Input should be greater than 0 (got -1)"),
+    ("[fence]\ncircles = [{ x = 0, y = 0 }]", "missing key 'fence.circles.0.radius'"),
+    ("[fence]\ncircles = [{ x = 0, y = 0, radius = 1, inclusion = 3 }]",
+     "key 'fence.circles.0.inclusion': Input should be a valid boolean"),
+    ("[fence]\ncircles = [{ x = 5000, y = 0, radius = 1 }]",
+     "key 'fence.circles.0.x': Input should be less than or equal to 1000 (got 5000)"),
+    ("[fence]\npolygons = []", "key 'fence': a [fence] needs polygons or circles"),
+    ("[fence]\nzones = []", "unknown key 'fence.zones'"),
+    ("[rally]\npoints = []",
+     "key 'rally.points': List should have at least 1 item after validation"),
+    ("[rally]\npoints = [{ x = 1.0, z = 1.0 }]", "missing key 'rally.points.0.y'"),
+    ("[rally]\npoints = [{ x = 1.0, y = 0.0, z = -1.0 }]",
+     "key 'rally.points.0.z': Input should be greater than or equal to 0 (got -1.0)"),
+    ("[params]\nRTL_TYPE = 2", "key 'params': RTL_TYPE: 2 is outside [0, 1]"),
+    ("[params]\nCOM_DISARM_LAND = 30", "key 'params': COM_DISARM_LAND: 30 is outside"),
+]
+
+
+@pytest.mark.parametrize("body,message", BAD_FENCE)
+def test_a_malformed_fence_or_rally_point_is_one_line_and_exit_2(body, message, tmp_path):
+    _one_line_exit_2(body + "\n", message, tmp_path)
 
 
 @pytest.mark.parametrize("body,message", BAD)
