@@ -33,7 +33,7 @@ from . import command_protocol, mission_protocol, modes, param_protocol, refusal
 from .bounded import LruDict, TokenBucket
 from .inbox import Inbox
 from .links import Link, Reception, TlogWriter, statustext_messages
-from .streams import LANDED, STREAMS, Telemetry
+from .streams import LANDED, STREAMS, Telemetry, event_messages
 
 log = logging.getLogger(__name__)
 _DEFAULT_GAINS = Gains(2.08, 2.08, 4.0, 4.0)  # the parameters of a controller not in Python
@@ -105,7 +105,7 @@ class MavlinkBridge(Observer):
         self.statustexts: list[str] = []  # the latest texts (bounded, see statustext)
         self.after_ack: list = []
         self.mission_upload: dict | None = None
-        self.mission_raw: tuple | None = None  # (the vehicle's mission, its uploaded items)
+        self.mission_raw: dict | None = None  # mission type -> (the vehicle's, as uploaded)
         self.gcs_seen = False
 
     # ---- observer hooks ------------------------------------------------------------
@@ -183,16 +183,16 @@ class MavlinkBridge(Observer):
         done(CommandResult(False, NO_VEHICLE))
 
     def forward(self) -> None:
-        """The vehicle's events on the wire: texts, items reached, the current item."""
+        """The vehicle's events on the wire: texts, items reached, the current item, the
+        mode."""
         events = self.vehicle.events if self.vehicle is not None else ()
         while events:
             e = events.popleft()
             if e.kind == "text":
                 self.statustext(e.text, SEVERITY[e.severity])
-            elif e.kind == "reached":
-                self.broadcast(mavlink.MAVLink_mission_item_reached_message(e.seq))
-            elif e.kind == "current":
-                self.broadcast(mavlink.MAVLink_mission_current_message(e.seq))
+            else:  # items reached, the current item, CURRENT_MODE on a mode change
+                for m in event_messages(e):
+                    self.broadcast(m)
 
     def sync(self, t: float) -> None:
         """The snapshot of this point, and the vehicle's events on the wire."""

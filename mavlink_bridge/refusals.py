@@ -36,6 +36,7 @@ def answer_failure(b, link, msg) -> None:
         elif mtype.startswith("MISSION_"):
             b.mission_upload = None
             link.send(mavlink.MAVLink_mission_ack_message(
-                msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ERROR, 0))
+                msg.get_srcSystem(), msg.get_srcComponent(), mavlink.MAV_MISSION_ERROR,
+                getattr(msg, "mission_type", 0)))
     except Exception as e:
         b.contained("answer_failure", e)

@@ -23,7 +23,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 LANDED = {LandedState.ON_GROUND: mavlink.MAV_LANDED_STATE_ON_GROUND,
           LandedState.TAKEOFF: mavlink.MAV_LANDED_STATE_TAKEOFF,
           LandedState.IN_AIR: mavlink.MAV_LANDED_STATE_IN_AIR,
@@ -299,6 +301,19 @@ def _protocol_version(tm, s):
 @stream("CURRENT_MODE", 2.0)
 def _current_mode(tm, s):
     return [modes.current_mode(s.mode)]
+
+
+def event_messages(e) -> list:
+    """The messages of a vehicle's event (other than a text): MISSION_ITEM_REACHED,
+    MISSION_CURRENT, and CURRENT_MODE when the mode changes (MAVLink asks for it on every
+    change and at a low rate: the CURRENT_MODE stream's 0.5 Hz)."""
+    if e.kind == "reached":
+        return [mavlink.MAVLink_mission_item_reached_message(e.seq)]
+    if e.kind == "current":
+        return [mavlink.MAVLink_mission_current_message(e.seq)]
+    if e.kind == "mode":
+        return [modes.current_mode(FlightMode(e.text))]
+    return []
 
 
 STREAM_IDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}", None): n for n in STREAMS}

@@ -177,9 +177,28 @@ POSITION_COMMANDS = frozenset({C.MAV_CMD_DO_REPOSITION, C.MAV_CMD_DO_ORBIT,
 #: Mission items the vehicle flies: their position (x, y in the message's unit) and z
 NAV_ITEMS = frozenset({C.MAV_CMD_NAV_WAYPOINT, C.MAV_CMD_NAV_TAKEOFF,
                        C.MAV_CMD_NAV_LOITER_TIME, C.MAV_CMD_NAV_LAND})
+#: Fence items (all positional): polygon vertices (param1 the polygon's vertex count),
+#: circles (param1 the radius [m]) and the fence return point; rally points
+POLYGON_ITEMS = frozenset({C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                           C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION})
+CIRCLE_ITEMS = frozenset({C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION,
+                          C.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION})
+#: mission type -> the commands its items may be
+TYPE_COMMANDS = {
+    C.MAV_MISSION_TYPE_MISSION: NAV_ITEMS | {C.MAV_CMD_DO_CHANGE_SPEED},
+    C.MAV_MISSION_TYPE_FENCE: POLYGON_ITEMS | CIRCLE_ITEMS | {C.MAV_CMD_NAV_FENCE_RETURN_POINT},
+    C.MAV_MISSION_TYPE_RALLY: frozenset({C.MAV_CMD_NAV_RALLY_POINT}),
+}
+POSITIONAL = NAV_ITEMS | TYPE_COMMANDS[C.MAV_MISSION_TYPE_FENCE] | \
+    TYPE_COMMANDS[C.MAV_MISSION_TYPE_RALLY]
+MAX_VERTICES = 500  # a polygon's (the items of an upload at most)
+_VERTICES = (Range(3, MAX_VERTICES, integer=True), C.MAV_MISSION_INVALID_PARAM1)
+_RADIUS = (Range(0.01, 2000.0), C.MAV_MISSION_INVALID_PARAM1)  # m
 ITEM_PARAMS = {  # command -> {field: (range, MAV_MISSION_RESULT if refused)}
     C.MAV_CMD_NAV_LOITER_TIME: {"param1": (Range(0.0, 86400.0), C.MAV_MISSION_INVALID_PARAM1)},
     C.MAV_CMD_DO_CHANGE_SPEED: {"param2": (Range(-2.0, 1000.0), C.MAV_MISSION_INVALID_PARAM2)},
+    **dict.fromkeys(POLYGON_ITEMS, {"param1": _VERTICES}),
+    **dict.fromkeys(CIRCLE_ITEMS, {"param1": _RADIUS}),
 }
 
 #: Messages other than commands and mission items: field -> range, and the condition
@@ -257,10 +276,15 @@ def refusal(msg) -> Refusal | None:
 
 def item_refusal(msg, float_form: bool) -> Refusal | None:
     """A mission item's (MISSION_ITEM_INT, or MISSION_ITEM if float_form) first field
-    outside its range, with the MAV_MISSION_RESULT to answer."""
-    if msg.mission_type != C.MAV_MISSION_TYPE_MISSION:
+    outside its range, with the MAV_MISSION_RESULT to answer: a command that is not one of
+    its mission type's (a waypoint in a fence, a fence vertex in a mission) is
+    MAV_MISSION_UNSUPPORTED."""
+    commands = TYPE_COMMANDS.get(msg.mission_type)
+    if commands is None:
         return Refusal("mission_type", msg.mission_type, C.MAV_MISSION_UNSUPPORTED)
-    if msg.command in NAV_ITEMS:
+    if msg.command not in commands:
+        return Refusal("command", msg.command, C.MAV_MISSION_UNSUPPORTED)
+    if msg.command in POSITIONAL:
         if msg.frame not in GLOBAL_FRAMES:
             return Refusal("frame", msg.frame, C.MAV_MISSION_UNSUPPORTED_FRAME)
         lat, lon = (LAT, LON) if float_form else (LAT_E7, LON_E7)
@@ -269,8 +293,6 @@ def item_refusal(msg, float_form: bool) -> Refusal | None:
                                 ("z", ALT, C.MAV_MISSION_INVALID_PARAM7)):
             if not rng.ok(getattr(msg, name)):
                 return Refusal(name, getattr(msg, name), code)
-    elif msg.command not in ITEM_PARAMS:
-        return Refusal("command", msg.command, C.MAV_MISSION_UNSUPPORTED)
     for name, (rng, code) in ITEM_PARAMS.get(msg.command, {}).items():
         if not rng.ok(getattr(msg, name)):
             return Refusal(name, getattr(msg, name), code)
