@@ -520,3 +520,264 @@ def test_the_setup_parameters_describe_the_simulation_in_process():
         assert value(sent, "BAT_LOW_THR") == pytest.approx(0.2)
     finally:
         v.close()
+
+
+# ---- geofence and rally points -------------------------------------------------------------
+
+GCS_MAV = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+FENCE, RALLY = C.MAV_MISSION_TYPE_FENCE, C.MAV_MISSION_TYPE_RALLY
+
+
+def pack(msg) -> bytes:
+    return bytes(msg.pack(GCS_MAV))
+
+
+def plan_item(cmd, x=0.0, y=0.0, z=0.0, p1=0.0, frame=C.MAV_FRAME_GLOBAL, kind=FENCE):
+    """A MISSION_ITEM_INT's fields at (x, y) of the paper's frame (north x, west y) [m]."""
+    lat, lon, _ = frames.global_from_ned(DEFAULT_HOME, x, -y, 0.0)
+    return dict(frame=frame, command=cmd, param1=p1, x=frames.degE7(lat), y=frames.degE7(lon),
+                z=z, mission_type=kind)
+
+
+def upload(v, kind, items):
+    """Upload items as a ground station does (MISSION_COUNT, then each MISSION_ITEM_INT
+    the vehicle requests); the MISSION_ACK and the texts sent meanwhile."""
+    sent, texts = v.step(pack(C.MAVLink_mission_count_message(1, 1, len(items), kind))), []
+    for _ in range(len(items) + 5):  # bounded
+        texts += [m.text for m in sent if m.get_type() == "STATUSTEXT"]
+        acks = [m for m in sent if m.get_type() == "MISSION_ACK"]
+        if acks:
+            return acks[0], texts
+        out = []
+        for r in (m for m in sent if m.get_type() == "MISSION_REQUEST_INT"):
+            assert r.mission_type == kind
+            it = items[r.seq]
+            out.append(pack(C.MAVLink_mission_item_int_message(
+                1, 1, r.seq, it["frame"], it["command"], 0, 1, it["param1"], 0.0, 0.0, 0.0,
+                it["x"], it["y"], it["z"], it["mission_type"])))
+        sent = v.step(*out)
+    raise AssertionError("no MISSION_ACK")
+
+
+def download(v, kind) -> list:
+    sent = v.step(pack(C.MAVLink_mission_request_list_message(1, 1, kind)))
+    (count,) = [m for m in sent if m.get_type() == "MISSION_COUNT"]
+    assert count.mission_type == kind
+    out = []
+    for i in range(count.count):
+        sent = v.step(pack(C.MAVLink_mission_request_int_message(1, 1, i, kind)))
+        (m,) = [m for m in sent if m.get_type() == "MISSION_ITEM_INT"]
+        assert (m.seq, m.mission_type) == (i, kind)
+        out.append(m)
+    return out
+
+
+def clear(v, kind):
+    sent = v.step(pack(C.MAVLink_mission_clear_all_message(1, 1, kind)))
+    sent += v.step()
+    (ack,) = [m for m in sent if m.get_type() == "MISSION_ACK"]
+    return ack
+
+
+SQUARE = [(-1.0, -1.0), (2.0, -1.0), (2.0, 1.0), (-1.0, 1.0)]
+FENCE_ITEMS = [plan_item(C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, x, y, p1=4)
+               for x, y in SQUARE] + [
+    plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, 1.0, 0.5, p1=0.3),
+    plan_item(C.MAV_CMD_NAV_FENCE_RETURN_POINT, 0.0, 0.0, 2.0,
+              frame=C.MAV_FRAME_GLOBAL_RELATIVE_ALT)]
+RALLY_ITEMS = [plan_item(C.MAV_CMD_NAV_RALLY_POINT, 1.5, -0.5, 1.0, kind=RALLY,
+                         frame=C.MAV_FRAME_GLOBAL_RELATIVE_ALT),
+               plan_item(C.MAV_CMD_NAV_RALLY_POINT, -2.0, 0.0, 0.0, kind=RALLY,
+                         frame=C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)]
+
+
+def same_items(got, sent) -> None:
+    """Downloaded items equal the uploaded ones, field by field (floats as float32)."""
+    assert len(got) == len(sent)
+    for m, it in zip(got, sent, strict=True):
+        assert (m.frame, m.command, m.x, m.y, m.mission_type) == \
+            (it["frame"], it["command"], it["x"], it["y"], it["mission_type"])
+        assert (m.param1, m.z) == pytest.approx((it["param1"], it["z"]), rel=1e-6, abs=1e-6)
+
+
+def test_fence_and_rally_upload_download_and_clear_in_process():
+    """Each mission type is stored apart (as PX4 does): a fence (a 4-vertex inclusion
+    polygon, an exclusion circle, a return point) and rally points upload with their
+    mission type on every request and ACK, become the vehicle's zones and points in
+    metres, download as sent, and clear per type and all together."""
+    from vehicle import SteppedVehicle
+
+    waypoint = [dict(plan_item(C.MAV_CMD_NAV_WAYPOINT, 0.5, 0.0, 1.0, kind=0),
+                     frame=C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)]
+    v = SteppedVehicle()
+    try:
+        assert download(v, FENCE) == [] and download(v, RALLY) == []
+        assert upload(v, 0, waypoint)[0].type == C.MAV_MISSION_ACCEPTED
+        ack, _ = upload(v, FENCE, FENCE_ITEMS)
+        assert (ack.type, ack.mission_type) == (C.MAV_MISSION_ACCEPTED, FENCE)
+        ack, _ = upload(v, RALLY, RALLY_ITEMS)
+        assert (ack.type, ack.mission_type) == (C.MAV_MISSION_ACCEPTED, RALLY)
+        fence = v.bridge.vehicle.fence
+        (poly, circle) = fence.zones
+        assert poly.inclusion and not poly.is_circle
+        assert [c for p in poly.vertices for c in p] == \
+            pytest.approx([c for p in SQUARE for c in p], abs=0.02)
+        assert not circle.inclusion and circle.radius == pytest.approx(0.3)
+        assert circle.center == pytest.approx((1.0, 0.5), abs=0.02)
+        assert fence.return_point == pytest.approx((0.0, 0.0, 2.0), abs=0.02)
+        assert [c for p in v.bridge.vehicle.rally for c in p] == \
+            pytest.approx([1.5, -0.5, 1.0, -2.0, 0.0, 0.0], abs=0.02)
+        same_items(download(v, FENCE), FENCE_ITEMS)
+        same_items(download(v, RALLY), RALLY_ITEMS)
+        same_items(download(v, 0), waypoint)  # the mission is untouched
+        ack = clear(v, FENCE)
+        assert (ack.type, ack.mission_type) == (C.MAV_MISSION_ACCEPTED, FENCE)
+        assert download(v, FENCE) == [] and v.bridge.vehicle.fence.zones == ()
+        same_items(download(v, RALLY), RALLY_ITEMS)
+        same_items(download(v, 0), waypoint)
+        ack = clear(v, C.MAV_MISSION_TYPE_ALL)
+        assert (ack.type, ack.mission_type) == (C.MAV_MISSION_ACCEPTED, C.MAV_MISSION_TYPE_ALL)
+        assert download(v, RALLY) == [] and download(v, 0) == []
+        assert v.bridge.vehicle.rally == [] and v.bridge.vehicle.mission == []
+    finally:
+        v.close()
+
+
+V_IN, V_EX = C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, \
+    C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+BAD_PLANS = [  # (mission type, items, MAV_MISSION_RESULT)
+    (FENCE, [plan_item(C.MAV_CMD_NAV_WAYPOINT)], C.MAV_MISSION_UNSUPPORTED),
+    (FENCE, [plan_item(C.MAV_CMD_NAV_RALLY_POINT)], C.MAV_MISSION_UNSUPPORTED),
+    (RALLY, [plan_item(V_IN, p1=3, kind=RALLY)] * 3, C.MAV_MISSION_UNSUPPORTED),
+    (0, [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, p1=1.0, kind=0)],
+     C.MAV_MISSION_UNSUPPORTED),
+    (FENCE, [plan_item(V_IN, x, 0.0, p1=2) for x in (0.0, 1.0)], C.MAV_MISSION_INVALID_PARAM1),
+    (FENCE, [plan_item(V_IN, x, y, p1=4) for x, y in SQUARE[:3]] +
+     [plan_item(V_IN, -1.0, 1.0, p1=3)], C.MAV_MISSION_INVALID_PARAM1),  # 4, 4, 4, then 3
+    (FENCE, [plan_item(V_IN, x, y, p1=4) for x, y in SQUARE[:3]],
+     C.MAV_MISSION_INVALID_PARAM1),  # a 4-vertex polygon ends after 3
+    (FENCE, [plan_item(V_IN, x, y, p1=4) for x, y in SQUARE[:3]] +
+     [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, p1=1.0)], C.MAV_MISSION_INVALID_PARAM1),
+    (FENCE, [plan_item(V_IN, x, y, p1=4) for x, y in SQUARE[:2]] +
+     [plan_item(V_EX, x, y, p1=4) for x, y in SQUARE[2:]], C.MAV_MISSION_INVALID_PARAM1),
+    (FENCE, [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, p1=0.0)],
+     C.MAV_MISSION_INVALID_PARAM1),
+    (FENCE, [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, p1=1.0, kind=0)],
+     C.MAV_MISSION_ERROR),  # an item of another mission type
+    (FENCE, [dict(plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, p1=1.0),
+                  frame=C.MAV_FRAME_LOCAL_NED)], C.MAV_MISSION_UNSUPPORTED_FRAME),
+    (RALLY, [dict(plan_item(C.MAV_CMD_NAV_RALLY_POINT, kind=RALLY), x=95 * 10**7)],
+     C.MAV_MISSION_INVALID_PARAM5_X),
+]
+
+
+def test_a_bad_fence_or_rally_upload_is_refused_with_the_protocols_code_in_process():
+    """Each refused upload is answered its MAV_MISSION_RESULT (with its mission type) and
+    a warning saying why; the fence and rally points stored before stay."""
+    from vehicle import SteppedVehicle
+
+    v = SteppedVehicle()
+    try:
+        assert upload(v, FENCE, FENCE_ITEMS)[0].type == C.MAV_MISSION_ACCEPTED
+        assert upload(v, RALLY, RALLY_ITEMS)[0].type == C.MAV_MISSION_ACCEPTED
+        fence, rally = v.bridge.vehicle.fence, v.bridge.vehicle.rally
+        for kind, items, code in BAD_PLANS:
+            ack, texts = upload(v, kind, items)
+            assert (ack.type, ack.mission_type) == (code, kind), (items, texts)
+            assert "rejected" in "".join(texts), texts
+            assert v.bridge.vehicle.fence is fence and v.bridge.vehicle.rally is rally
+            assert v.bridge.mission_upload is None
+        same_items(download(v, FENCE), FENCE_ITEMS)
+    finally:
+        v.close()
+
+
+def test_the_fence_and_rally_capability_bits_in_process():
+    from vehicle import SteppedVehicle
+
+    v = SteppedVehicle()
+    try:
+        sent = v.step(pack(C.MAVLink_command_long_message(
+            1, 1, C.MAV_CMD_REQUEST_MESSAGE, 0, C.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+            0, 0, 0, 0, 0, 0)))
+        (av,) = [m for m in sent if m.get_type() == "AUTOPILOT_VERSION"]
+        assert av.capabilities & C.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+        assert av.capabilities & C.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+        assert av.capabilities & C.MAV_PROTOCOL_CAPABILITY_MISSION_INT  # as before
+    finally:
+        v.close()
+
+
+def _custom(main, sub=0):
+    return (main << 16) | (sub << 24)
+
+
+def test_current_mode_is_sent_when_the_mode_changes_in_process():
+    """CURRENT_MODE goes out at the point the mode changes (its 0.5 Hz stream turned off
+    here, so that only the change sends it), and not while the mode stays."""
+    from vehicle import SteppedVehicle
+
+    v = SteppedVehicle()
+    try:
+        v.bridge.intervals["CURRENT_MODE"] = 0.0
+        v.run_for(0.5)
+        sent = v.step(pack(C.MAVLink_command_long_message(
+            1, 1, C.MAV_CMD_DO_SET_MODE, 0, 1, 3, 0, 0, 0, 0, 0)))  # position
+        modes_sent = [m for m in sent if m.get_type() == "CURRENT_MODE"]
+        assert [(m.custom_mode, m.standard_mode) for m in modes_sent] == [(_custom(3), 1)]
+        assert [m for m in v.run_for(1.0) if m.get_type() == "CURRENT_MODE"] == []
+        sent = v.step(pack(C.MAVLink_set_mode_message(1, 1, _custom(4, 3))))  # hold
+        assert [m.custom_mode for m in sent if m.get_type() == "CURRENT_MODE"] == \
+            [_custom(4, 3)]
+    finally:
+        v.close()
+
+
+def test_a_fence_breach_over_mavlink_says_so_and_returns_in_process():
+    """Armed and up, an inclusion circle of 0.5 m around the origin is uploaded (one that leaves
+    the vehicle outside is refused); GF_ACTION = 3 (return, set over MAVLink); a
+    DO_REPOSITION 1.2 m north breaches it: the STATUSTEXT, CURRENT_MODE and the heartbeat
+    say Return (4/5), and the vehicle lands at home."""
+    import struct
+
+    from vehicle import SteppedVehicle
+
+    def cmd(command, *p):
+        p = list(p) + [0.0] * (7 - len(p))
+        return pack(C.MAVLink_command_long_message(1, 1, command, 0, *p))
+
+    v = SteppedVehicle()
+    try:
+        raw = struct.unpack("<f", struct.pack("<i", 3))[0]
+        v.step(pack(C.MAVLink_param_set_message(1, 1, b"GF_ACTION", raw, 6)))
+        v.step(cmd(400, 1))
+        v.step(cmd(22, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
+        v.run_for(4.0)
+        assert v.bridge.vehicle.params.values["GF_ACTION"] == 3
+        away = [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, 5.0, 5.0, p1=1.0)]
+        ack, texts = upload(v, FENCE, away)
+        assert ack.type == C.MAV_MISSION_ERROR
+        assert "Geofence invalid, doesn't contain current vehicle position" in "".join(texts)
+        ack, _ = upload(v, FENCE, [plan_item(C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, p1=0.5)])
+        assert ack.type == C.MAV_MISSION_ACCEPTED
+        lat, lon, _ = frames.global_from_ned(v.bridge.home, 1.2, 0.0, 0.0)
+        v.step(pack(C.MAVLink_command_int_message(
+            1, 1, C.MAV_FRAME_GLOBAL, C.MAV_CMD_DO_REPOSITION, 0, 0, -1, 0, 0, math.nan,
+            frames.degE7(lat), frames.degE7(lon), math.nan)))
+        for _ in range(200):  # bounded: 14 s of simulated time
+            sent = v.step()
+            texts = [m.text for m in sent if m.get_type() == "STATUSTEXT"]
+            if any(t.startswith("Geofence") for t in texts):
+                break
+        assert texts[0] == "Geofence breached: returning"
+        s = v.bridge.snapshot  # just past the circle (0.3 m/s: 2 cm a point)
+        assert 0.5 <= math.hypot(s.x, s.y) < 0.53
+        assert [m.custom_mode for m in sent if m.get_type() == "CURRENT_MODE"][-1] == \
+            _custom(4, 5)
+        assert v.bridge.telemetry.heartbeat().custom_mode == _custom(4, 5)
+        v.run_for(20.0)
+        s = v.bridge.snapshot
+        home = v.bridge.vehicle.home  # where it armed
+        assert not v.bridge.armed and s.z == 0.0 and math.dist((s.x, s.y), home[:2]) < 0.05
+    finally:
+        v.close()
