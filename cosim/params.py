@@ -97,6 +97,12 @@ def specs(gains: Mapping[str, float]) -> list[ParamSpec]:
         ParamSpec("RTL_TYPE", INT32, 0, 0, 1,
                   "Return destination: 0 the closest of home and the rally points, 1 the "
                   "closest rally point (home if none); direct path, lands there", (0, 1)),
+        ParamSpec("COM_LOW_BAT_ACT", INT32, 0, 0, 3,
+                  "Battery failsafe in flight: 0 warnings only, 2 land at BAT_CRIT_THR, 3 "
+                  "return at BAT_CRIT_THR and land at BAT_EMERGEN_THR", (0, 2, 3)),
+        ParamSpec("QC_BAT_FLT_T", REAL32, 600.0, 10.0, 36000.0,
+                  "Simulated battery: time armed from full to empty [s] (ten times longer "
+                  "disarmed)"),
         ParamSpec("COM_DISARM_LAND", REAL32, 1.0, -1.0, 20.0,
                   "Disarm this long after the landing detector sees the ground [s] (0 or "
                   "less: stay armed)"),

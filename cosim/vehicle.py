@@ -384,7 +384,11 @@ class VehicleUnit:
         self.fence: Fence = self._initial_fence
         self.rally: list[tuple[float, float, float]] = list(self._initial_rally)
         self._rtl_dest: tuple[float, float] = (0.0, 0.0)  # where a return lands
-        self._landed_at: float | None = None  # when the landing detector saw the ground
+        #: the simulated battery: the fraction left, and the worst level reached (0 fine,
+        #: 1 low, 2 critical, 3 emergency)
+        self.battery = 1.0
+        self._battery_level = 0
+        self._battery_t: float | None = None
         self._started = False
         #: every logged command: {"t", "command", "args", "accepted", "reason"}
         self.log: list[dict] = []
@@ -1040,6 +1044,7 @@ class VehicleUnit:
                 self._ref = Circling(cx, cy, cz, r, w, t, a, self.psi)
                 self._target = None
         flying = self.armed and self.landed is not LandedState.ON_GROUND
+        self._drain_battery(t, flying)
         if flying:
             self._check_link(t)
             self._check_fence(x, y, z)
@@ -1067,6 +1072,32 @@ class VehicleUnit:
             self._text(f"{what}: holding", "warning")
             self._set_mode(FlightMode.HOLD)
             self._hold_here()
+
+    def _drain_battery(self, t: float, flying: bool) -> None:
+        """The simulated pack: empty after QC_BAT_FLT_T seconds armed (ten times that
+        disarmed). Below BAT_LOW_THR a warning; below BAT_CRIT_THR and BAT_EMERGEN_THR,
+        in flight, COM_LOW_BAT_ACT's action (PX4's: 0 warnings only, 2 land at
+        critical, 3 return at critical and land at emergency); each level once."""
+        v = self.params.values
+        if self._battery_t is not None:
+            rate = 1.0 if self.armed else 0.1
+            self.battery = max(0.0, self.battery - (t - self._battery_t) * rate
+                               / v["QC_BAT_FLT_T"])
+        self._battery_t = t
+        b = self.battery
+        level = 3 if b < v["BAT_EMERGEN_THR"] else 2 if b < v["BAT_CRIT_THR"] else \
+            1 if b < v["BAT_LOW_THR"] else 0
+        if level <= self._battery_level:
+            return
+        self._battery_level = level
+        what = f"Battery {('low', 'critical', 'emergency')[level - 1]}"
+        act = int(v["COM_LOW_BAT_ACT"])
+        if level == 1 or act == 0 or not flying:
+            self._text(what, "warning")
+        elif level == 2 and act == 3:
+            self._failsafe(ACTION_RETURN, what)
+        else:
+            self._failsafe(ACTION_LAND, what)
 
     def _check_link(self, t: float) -> None:
         if self._link_t is None or self._link_lost:
@@ -1128,6 +1159,7 @@ class VehicleUnit:
             "armed": self.armed, "mode": self.mode.value, "landed": self.landed.value,
             "position": [x, y, z], "home": list(self.home),
             "distance_from_home": math.hypot(x - hx, y - hy),
+            "battery": self.battery,
             "mission_items": len(self.mission), "fence_zones": len(self.fence.zones),
             "rally_points": len(self.rally),
             "reached": [{"seq": s, "t": t} for s, t in self.reached],

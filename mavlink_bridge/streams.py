@@ -58,6 +58,7 @@ class Snapshot:
     landed: int = mavlink.MAV_LANDED_STATE_ON_GROUND
     mission_seq: int = 0
     home: tuple = (0.0, 0.0, 0.0)  # the vehicle's home, paper's frame
+    battery: float | None = None  # the vehicle's battery left (None: no vehicle)
 
 
 #: The registry: name -> default interval [s] (0: only on request), name -> builder
@@ -108,10 +109,11 @@ class Telemetry:
         o = dict(zip(plant.OUTPUTS, plant.outputs, strict=True))
         c = dict(zip(controller.OUTPUTS, controller.outputs, strict=True))
         sat = [int(c.get(f"sat{i}_{a}", 0)) for a in ("theta", "phi") for i in range(1, 5)]
+        battery = None
         if vehicle is not None:
             mode, armed, seq, home = vehicle.mode, vehicle.armed, vehicle.mission_current, \
                 vehicle.home
-            landed = LANDED[vehicle.landed]
+            landed, battery = LANDED[vehicle.landed], vehicle.battery
         else:
             mode, armed, seq, home = FlightMode.HOLD, getattr(controller, "armed", True), 0, \
                 (0.0, 0.0, 0.0)
@@ -120,7 +122,7 @@ class Telemetry:
             t, o["x"], o["y"], o["z"], o["psi"], o["theta"], o["phi"], o["vx"], o["vy"],
             o["vz"], o["p"], o["q"], o["r"], (o["w1"], o["w2"], o["w3"], o["w4"]), o["u"],
             sum(v << i for i, v in enumerate(sat[:4])), sum(v << i for i, v in enumerate(sat[4:])),
-            mode, armed, landed, seq, home)
+            mode, armed, landed, seq, home, battery)
 
     def heartbeat(self):
         s = self.snapshot
@@ -137,9 +139,11 @@ class Telemetry:
         return frames.global_from_ned(self.origin, *frames.ned_from_paper(*s.home))
 
     def battery(self) -> tuple[float, int]:
-        """A simulated 3S battery draining with time in the air (10 minutes to empty)."""
+        """A simulated 3S battery: the vehicle's (QC_BAT_FLT_T), or, without a vehicle,
+        draining with time (10 minutes to empty armed)."""
         s = self.snapshot
-        remaining = max(0.0, 1.0 - s.t / 600.0) if s.armed else max(0.0, 1.0 - s.t / 6000.0)
+        remaining = s.battery if s.battery is not None else \
+            max(0.0, 1.0 - s.t / 600.0) if s.armed else max(0.0, 1.0 - s.t / 6000.0)
         return 10.5 + 2.1 * remaining, int(round(100 * remaining))
 
 

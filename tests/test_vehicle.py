@@ -750,6 +750,29 @@ command = "land"
         assert not any("disarmed" in t for t in f.texts())
 
 
+@pytest.mark.parametrize("action,modes", [
+    (0, (FlightMode.HOLD, FlightMode.HOLD)),  # warnings only
+    (2, (FlightMode.LAND, FlightMode.LAND)),  # land at the critical level
+    (3, (FlightMode.RTL, FlightMode.LAND)),  # return at critical, land at emergency
+])
+def test_the_battery_failsafe_takes_the_action_of_COM_LOW_BAT_ACT(action, modes, fmu_path):
+    # the documented pack: empty after QC_BAT_FLT_T = 20 s armed, ten times slower
+    # disarmed; armed at 0.5 s: left(t) = 1 - (0.5 * 0.1 + (t - 0.5)) / 20, so below
+    # BAT_LOW_THR 0.15 after t = 17.45 s, BAT_CRIT_THR 0.07 after 19.05 s and
+    # BAT_EMERGEN_THR 0.05 after 19.45 s
+    f = fly(UP + f"\n[params]\nQC_BAT_FLT_T = 20.0\nCOM_LOW_BAT_ACT = {action}\n", fmu_path,
+            stop_time=21.0)
+    for what, t in (("Battery low", 17.45), ("Battery critical", 19.05),
+                    ("Battery emergency", 19.45)):
+        assert f.text_time(what) == pytest.approx(t, abs=T + 1e-9), what
+    k_crit, k_emer = (f.k_of(f.text_time(w)) for w in ("Battery critical", "Battery emergency"))
+    assert f.mode_at(k_crit - 1) is FlightMode.HOLD
+    assert (f.mode_at(k_crit), f.mode_at(k_emer)) == modes
+    assert f.vehicle.battery == 0.0  # left(21) < 0: empty
+    low = next(e for e in f.vehicle.texts if e["text"] == "Battery low")
+    assert low["severity"] == "warning"
+
+
 # ---- refusals ---------------------------------------------------------------------------
 
 def test_disarm_in_the_air_is_refused_in_the_summary(fmu_path, tmp_path):
@@ -932,6 +955,7 @@ BAD_FENCE = [
      "key 'rally.points.0.z': Input should be greater than or equal to 0 (got -1.0)"),
     ("[params]\nRTL_TYPE = 2", "key 'params': RTL_TYPE: 2 is outside [0, 1]"),
     ("[params]\nCOM_DISARM_LAND = 30", "key 'params': COM_DISARM_LAND: 30 is outside"),
+    ("[params]\nCOM_LOW_BAT_ACT = 1", "key 'params': COM_LOW_BAT_ACT: 1 is not one of 0, 2, 3"),
 ]
 
 
