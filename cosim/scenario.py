@@ -505,6 +505,9 @@ class Expect(_Strict):
     mission_reached: bool = False  # every [mission] item reached, in order
     mission_within: Positive | None = None  # the last item reached by then [s]
     home_within: Positive | None = None  # ends landed and disarmed, this near home [m]
+    # the first geofence breach took this action (GF_ACTION's), or there was none
+    fence_action: Literal["no breach", "none", "warning", "hold", "return", "land"] | None \
+        = None
 
 
 _UNSAFE_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
@@ -597,6 +600,9 @@ class Scenario(_Strict):
             if e is not None and e.home_within is not None:
                 return [("expect.home_within", "there is no vehicle (no commands, [mission] "
                          "or [params]) to land")]
+            if e is not None and e.fence_action is not None:
+                return [("expect.fence_action", "there is no vehicle (no commands, [fence] "
+                         "or [params]) to breach a fence")]
             return []
         out = []
         if self.reference.trajectory is not None:

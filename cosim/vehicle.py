@@ -70,6 +70,9 @@ FENCE_RADIUS_MAX = 2 * MAX_RANGE
 #: RTL_TYPE: return to the closest of home and the rally points, or to the closest rally
 #: point (home if there is none)
 RTL_CLOSEST, RTL_RALLY = 0, 1
+#: GF_ACTION's actions by name (a run's report and [expect] fence_action)
+FENCE_ACTIONS = {ACTION_NONE: "none", ACTION_WARN: "warning", ACTION_HOLD: "hold",
+                 ACTION_RETURN: "return", ACTION_LAND: "land"}
 
 
 class FlightMode(Enum):
@@ -381,6 +384,8 @@ class VehicleUnit:
         self._link_t: float | None = None  # the last ground station heartbeat
         self._link_lost = False
         self._fence_breached = False
+        #: every geofence breach (the first LOG_SIZE): {"t", "action"}
+        self.fence_breaches: list[dict] = []
         self.fence: Fence = self._initial_fence
         self.rally: list[tuple[float, float, float]] = list(self._initial_rally)
         self._rtl_dest: tuple[float, float] = (0.0, 0.0)  # where a return lands
@@ -1120,7 +1125,10 @@ class VehicleUnit:
             or not self.fence.inside(x, y)
         if out and not self._fence_breached:
             self._fence_breached = True
-            self._failsafe(int(v["GF_ACTION"]), "Geofence breached")
+            action = int(v["GF_ACTION"])
+            if len(self.fence_breaches) < LOG_SIZE:
+                self.fence_breaches.append({"t": self.t, "action": FENCE_ACTIONS[action]})
+            self._failsafe(action, "Geofence breached")
         elif not out:
             self._fence_breached = False
 
@@ -1161,7 +1169,7 @@ class VehicleUnit:
             "distance_from_home": math.hypot(x - hx, y - hy),
             "battery": self.battery,
             "mission_items": len(self.mission), "fence_zones": len(self.fence.zones),
-            "rally_points": len(self.rally),
+            "rally_points": len(self.rally), "fence_breaches": self.fence_breaches,
             "reached": [{"seq": s, "t": t} for s, t in self.reached],
             "commands": self.log, "commands_not_logged": self.log_dropped,
             "texts": self.texts,

@@ -113,11 +113,11 @@ def evaluate(scenario: Scenario, summary: dict) -> list[Check]:
 
 
 def _mission_checks(exp, vehicle: dict | None, add, le) -> None:
-    """The vehicle's criteria: every mission item reached, in order (and by when), and
-    the end: landed and disarmed at home."""
+    """The vehicle's criteria: every mission item reached, in order (and by when), the
+    end: landed and disarmed at home, and the first geofence breach's action."""
     if vehicle is None:
         if exp.mission_reached or exp.mission_within is not None or \
-                exp.home_within is not None:
+                exp.home_within is not None or exp.fence_action is not None:
             add("vehicle", "a vehicle", "none", False)
         return
     n = vehicle["mission_items"]
@@ -137,6 +137,12 @@ def _mission_checks(exp, vehicle: dict | None, add, le) -> None:
             f"{vehicle['landed'].replace('_', ' ')}, "
             f"{'armed' if vehicle['armed'] else 'disarmed'}, {d:.3g} from home",
             landed and d <= exp.home_within)
+    if exp.fence_action is not None:
+        breaches = vehicle.get("fence_breaches", [])
+        first = breaches[0]["action"] if breaches else "no breach"
+        add("geofence breach action", exp.fence_action,
+            f"{first} at {breaches[0]['t']:.2f} s" if breaches else first,
+            first == exp.fence_action)
 
 
 def format_table(checks: list[Check]) -> str:

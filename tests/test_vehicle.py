@@ -657,6 +657,29 @@ def test_a_breach_of_each_zone_kind_takes_the_action_of_GF_ACTION(zone, action, 
         assert edge < d["x"][-1] < 1.15 and d["z"][-1] == 0.0
 
 
+@pytest.mark.parametrize("expected,action,goto_x,ok", [
+    ("return", 3, 1.2, True), ("hold", 3, 1.2, False), ("no breach", 3, 0.3, True),
+    ("return", 3, 0.3, False), ("warning", 1, 1.2, True),
+])
+def test_the_fence_action_criterion(expected, action, goto_x, ok, fmu_path):
+    """[expect] fence_action: the first breach's action, from a flown run's report."""
+    text = UP + f"""
+[params]
+GF_ACTION = {action}
+
+[fence]
+circles = [{{ x = 0.0, y = 0.0, radius = 0.5 }}]
+
+[expect]
+completes = false
+fence_action = "{expected}"
+"""
+    f = fly(text, fmu_path, (4.0, "goto", {"x": goto_x, "y": 0.0, "z": 0.5}), stop_time=8.0)
+    summary = {"status": "completed", "reason": "", "peak": {}, "vehicle": f.vehicle.report()}
+    (check,) = [c for c in evaluate(f.scenario, summary) if c.name == "geofence breach action"]
+    assert check.passed is ok, check
+
+
 def test_the_fence_is_inside_every_inclusion_zone_and_outside_every_exclusion_zone():
     # an L-shaped (concave) polygon: the unit square less its top-right quarter
     ell = FenceZone(True, ((0, 0), (1, 0), (1, 0.5), (0.5, 0.5), (0.5, 1), (0, 1)))
@@ -987,6 +1010,10 @@ def test_a_malformed_mission_item_is_one_line_and_exit_2(body, message, tmp_path
     ("[expect]\nmission_reached = true\n\n[[script]]\ntime = 1\ncommand = \"arm\"",
      "key 'expect.mission_reached': there is no [mission] to check"),
     ("[expect]\nhome_within = 0.1", "key 'expect.home_within': there is no vehicle"),
+    ("[expect]\nfence_action = \"hold\"", "key 'expect.fence_action': there is no vehicle"),
+    ("[fence]\ncircles = [{ x = 0, y = 0, radius = 1 }]\n\n[expect]\nfence_action = \"rtl\"",
+     "key 'expect.fence_action': Input should be 'no breach', 'none', 'warning', 'hold', "
+     "'return' or 'land'"),
 ])
 def test_bad_params_and_criteria_are_one_line_and_exit_2(body, message, tmp_path):
     _one_line_exit_2(body + "\n", message, tmp_path)
