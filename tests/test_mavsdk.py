@@ -24,6 +24,14 @@ pytest.importorskip("mavsdk", minversion="4")
 
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.geofence import (  # noqa: E402
+    Circle,
+    FenceType,
+    GeofenceAsync,
+    GeofenceData,
+    Point,
+    Polygon,
+)
 from mavsdk.asyncio.plugins.info import InfoAsync  # noqa: E402
 from mavsdk.asyncio.plugins.mavlink_direct import (  # noqa: E402
     MavlinkDirectAsync,
@@ -33,6 +41,8 @@ from mavsdk.asyncio.plugins.mission import (  # noqa: E402
     MissionItem,
     MissionPlan,
 )
+from mavsdk.asyncio.plugins.mission_raw import MissionItem as RawItem  # noqa: E402
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ParamResult  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
     FixType,
@@ -161,9 +171,11 @@ def drone(loop, vehicle):
         d.telemetry, d.info, d.param = TelemetryAsync(system), InfoAsync(system), ParamAsync(system)
         d.action, d.mission = ActionAsync(system), MissionAsync(system)
         d.direct = MavlinkDirectAsync(system)
+        d.geofence, d.raw = GeofenceAsync(system), MissionRawAsync(system)
     d.run = lambda coro, timeout=10.0: loop.run_until_complete(asyncio.wait_for(coro, timeout))
     yield d
-    for name in ("telemetry", "info", "param", "action", "mission", "direct"):
+    for name in ("telemetry", "info", "param", "action", "mission", "direct", "geofence",
+                 "raw"):
         if hasattr(d, name):
             getattr(d, name).destroy()
     mavsdk.destroy()
@@ -285,6 +297,43 @@ def test_rejected_param_set(drone, vehicle):
     assert b.controller.gains == before and b.controller.gains.M_phi[1] == 1.0
     # the vehicle answers PARAM_ERROR: MAVSDK says why at once, rather than timing out
     assert err.value.result == ParamResult.VALUE_OUT_OF_RANGE
+
+
+# ---- geofence and rally points ----------------------------------------------------------
+def test_geofence_and_rally_points(drone, vehicle):
+    """MAVSDK's geofence plugin (polygons and circles, in its own frames) and its raw
+    rally points: uploaded, the vehicle's zones and points where MAVSDK put them (north,
+    east from home by the test's own flat-earth formula), downloaded as sent, cleared."""
+    d, b = drone, vehicle.bridge
+    square = [(-1.0, -1.0), (2.0, -1.0), (2.0, 1.0), (-1.0, 1.0)]  # (north, east) [m]
+    points = [Point(*global_from_local(b.home, n, e)) for n, e in square]
+    centre = Point(*global_from_local(b.home, 1.0, 0.5))
+    d.run(d.geofence.upload_geofence(GeofenceData(
+        [Polygon(points, FenceType.INCLUSION)], [Circle(centre, 0.3, FenceType.EXCLUSION)])))
+    (poly, circle) = b.vehicle.fence.zones
+    assert poly.inclusion and [(x, -y) for x, y in poly.vertices] == [
+        pytest.approx(p, abs=0.02) for p in square]
+    assert not circle.inclusion and circle.radius == pytest.approx(0.3, abs=1e-6)
+    assert (circle.center[0], -circle.center[1]) == pytest.approx((1.0, 0.5), abs=0.02)
+    got = d.run(d.geofence.download_geofence())
+    assert [(p.latitude_deg, p.longitude_deg) for p in got.polygons[0].points] == [
+        pytest.approx((p.latitude_deg, p.longitude_deg), abs=2e-7) for p in points]
+    assert got.polygons[0].fence_type == FenceType.INCLUSION
+    assert got.circles[0].radius == pytest.approx(0.3, abs=1e-6)
+    assert got.circles[0].fence_type == FenceType.EXCLUSION
+
+    lat, lon = global_from_local(b.home, 1.5, 0.5)
+    rally = [RawItem(0, 6, 5100, 0, 1, 0, 0, 0, 0, round(lat * 1e7), round(lon * 1e7), 1.0,
+                     2)]  # NAV_RALLY_POINT in GLOBAL_RELATIVE_ALT_INT
+    d.run(d.raw.upload_rally_points(rally))
+    ((x, y, z),) = b.vehicle.rally
+    assert (x, -y, z) == pytest.approx((1.5, 0.5, 1.0), abs=0.02)
+    (back,) = d.run(d.raw.download_rallypoints())
+    assert (back.command, back.x, back.y, back.mission_type) == (5100, rally[0].x,
+                                                                 rally[0].y, 2)
+    d.run(d.geofence.clear_geofence())
+    assert b.vehicle.fence.zones == () and d.run(d.geofence.download_geofence()).polygons == []
+    b.vehicle.submit("clear_rally")  # MAVSDK uploads no empty list; the flight returns home
 
 
 # ---- the flight ------------------------------------------------------------------------
