@@ -543,6 +543,9 @@ class VehicleUnit:
         if self.mode in MANUAL_MODES and self.stick["z"] > 100 and \
                 self.params.values["QC_MAN_THR"]:
             return denied("Arming denied: throttle not low")
+        if self.params.values["GF_ACTION"] != ACTION_NONE and \
+                not self.fence.inside(*self.position[:2]):
+            return denied("Arming denied: vehicle outside geofence")  # as PX4
         self.armed = True
         x, y, z = self.position
         if self.landed is LandedState.ON_GROUND:

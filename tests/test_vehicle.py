@@ -711,15 +711,29 @@ def test_a_fence_that_leaves_the_vehicle_outside_is_refused_in_flight(fmu_path):
     away = Fence((FenceZone(True, center=(5.0, 5.0), radius=1.0),))
     f = Flight(UP, fmu_path, stop_time=6.0)
     f.at(0.2, "set_fence", fence=away)  # on the ground: taken
+    f.at(0.3, "clear_fence")  # (arming outside it would be refused)
     f.at(4.0, "set_fence", fence=away)  # in the air, outside it: refused
     f.at(4.5, "param", name="GF_ACTION", value=0)
     f.at(5.0, "set_fence", fence=away)  # no fence action: taken
     f.run()
-    ground, air, _, no_action = (p.result for p in f.pending)
+    ground, _, air, _, no_action = (p.result for p in f.pending)
     assert ground.accepted and no_action.accepted
     assert not air.accepted and air.reason == ("Geofence invalid, doesn't contain current "
                                                "vehicle position")
     assert f.vehicle.fence == away
+
+
+def test_arming_outside_the_fence_is_refused_unless_GF_ACTION_is_none(fmu_path):
+    away = Fence((FenceZone(True, center=(5.0, 5.0), radius=1.0),))
+    f = Flight("[params]\nGF_ACTION = 1\n", fmu_path, stop_time=2.0)
+    f.at(0.2, "set_fence", fence=away)
+    f.at(0.5, "arm")
+    f.at(0.8, "param", name="GF_ACTION", value=0)
+    f.at(1.0, "arm")
+    f.run()
+    _, refused, _, armed = (p.result for p in f.pending)
+    assert refused.reason == "Arming denied: vehicle outside geofence"
+    assert armed.accepted and f.vehicle.armed
 
 
 @pytest.mark.parametrize("rtl_type,goto_x,land_x", [
