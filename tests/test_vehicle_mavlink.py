@@ -446,11 +446,14 @@ def test_protocol_version_and_standard_modes_on_request_in_process():
             acks, none = answer(v.step(request(435, bad)), 435)
             assert acks == [C.MAV_RESULT_DENIED] and none == []
 
+        # the 0.5 Hz stream off (the sender's wall clock would add one now and then): each
+        # CURRENT_MODE below is the one requested
+        v.bridge.intervals["CURRENT_MODE"] = 0.0
         acks, (frame,) = answer(v.step(request(436)), 436)
         m = decoder.parse_char(frame)
         assert (m.custom_mode, m.standard_mode) == ((4 << 16) | (3 << 24), 0)  # hold
         v.step(bytes(mavlink.MAVLink_command_long_message(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)
-                     .pack(gcs)))  # position
+                     .pack(gcs)))  # position (its CURRENT_MODE goes out with this step)
         acks, (frame,) = answer(v.step(request(436)), 436)
         m = decoder.parse_char(frame)
         assert (m.custom_mode, m.standard_mode) == (3 << 16, 1)
