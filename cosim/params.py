@@ -39,6 +39,25 @@ class ParamSpec:
     max: float
     description: str
     choices: tuple[int, ...] | None = None  # the values an enumerated INT32 may take
+    units: str = ""  # SI, as ground stations spell them ("m", "m/s", "s"); UNITS if unset
+
+    def __post_init__(self):
+        if not self.units and self.name in UNITS:
+            object.__setattr__(self, "units", UNITS[self.name])
+
+
+#: The units of the parameters that have some (ParamSpec.units when not given); a gain of
+#: (25) or (26) in 1/s or 1/s^2 (r1 and tau~psi are accelerations); "norm" is a fraction
+#: of 1 (shown in percent).
+UNITS = {
+    "QC_A_Z1": "1/s", "QC_A_Z2": "1/s^2", "QC_A_PSI1": "1/s", "QC_A_PSI2": "1/s^2",
+    "MIS_TAKEOFF_ALT": "m", "QC_MIS_SPEED": "m/s", "QC_ACC_RAD": "m",
+    "QC_MAN_TAU_MAX": "rad/s^2", "COM_RC_LOSS_T": "s", "COM_DL_LOSS_T": "s",
+    "GF_MAX_HOR_DIST": "m", "GF_MAX_VER_DIST": "m", "RTL_RETURN_ALT": "m",
+    "MPC_XY_VEL_MAX": "m/s", "BAT1_V_CHARGED": "V", "BAT1_V_EMPTY": "V",
+    "BAT_LOW_THR": "norm", "BAT_CRIT_THR": "norm", "BAT_EMERGEN_THR": "norm",
+    "RTL_LAND_DELAY": "s",
+}
 
 
 def _gain(name, default, desc, lo=1e-6, hi=1e3):
@@ -193,4 +212,5 @@ class ParamStore:
         return {key: self.values[name] for name, key in GAIN_KEYS.items()}
 
 
-__all__ = ["GAIN_KEYS", "INT32", "REAL32", "ParamSpec", "ParamStore", "ParamType", "specs"]
+__all__ = ["GAIN_KEYS", "INT32", "REAL32", "UNITS", "ParamSpec", "ParamStore", "ParamType",
+           "specs"]

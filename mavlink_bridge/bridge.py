@@ -2,7 +2,7 @@
 common dialect, PX4's conventions). The vehicle (cosim/vehicle.py) decides; the transport
 speaks the protocols, a module each: links.py (links, reception, the .tlog), streams.py
 (telemetry), param_protocol.py, mission_protocol.py, command_protocol.py, setpoints.py
-(and the joystick), modes.py (PX4's custom modes); refusals.py answers what is refused.
+(and the joystick), modes.py (PX4's custom modes), ftp.py; refusals.py answers refusals.
 
 Three threads: a receiver reads every link, classifies each frame by its header (wire.py),
 verifies signatures (signing.py), answers reads at once within a budget and queues the
@@ -31,6 +31,7 @@ from quadcosim.cosim.vehicle import CommandResult
 
 from . import command_protocol, mission_protocol, modes, param_protocol, refusals, setpoints, wire
 from .bounded import LruDict, TokenBucket
+from .ftp import on_message as ftp_message
 from .inbox import Inbox
 from .links import Link, Reception, TlogWriter, statustext_messages
 from .streams import LANDED, STREAMS, Telemetry
@@ -71,6 +72,7 @@ DISPATCH = {
     "SET_POSITION_TARGET_LOCAL_NED": setpoints.on_local_ned,
     "SET_POSITION_TARGET_GLOBAL_INT": setpoints.on_global_int,
     "MANUAL_CONTROL": setpoints.on_manual_control,
+    "FILE_TRANSFER_PROTOCOL": ftp_message,
 }
 
 

@@ -10,7 +10,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from . import frames, modes, wire
+from . import frames, ftp, metadata, modes, wire
 from .streams import STREAM_IDS, STREAMS
 
 C = mavlink
@@ -101,13 +101,17 @@ def _message_interval(b, p, _gi):
 
 def _request_message(b, p, _gi):
     """REQUEST_MESSAGE: param 1 the message id; for AVAILABLE_MODES, param 2 the mode's
-    index (1 to the number of modes; 0: all)."""
+    index (1 to the number of modes; 0: all); component metadata (metadata.py)."""
     if int(p[0]) == modes.dev.MAVLINK_MSG_ID_AVAILABLE_MODES:
         index = p[1]
         if not (math.isfinite(index) and index == int(index)
                 and 0 <= index <= len(modes.AVAILABLE)):
             return DENIED, f"No mode of index {index:g}"[:50]
         b.after_ack += modes.available_modes(int(index))
+        return ACCEPTED, None
+    if int(p[0]) in metadata.REQUESTABLE:  # COMPONENT_METADATA, COMPONENT_INFORMATION
+        b.after_ack.append(metadata.message(int(p[0]), ftp.server(b).files,
+                                            b.telemetry.time_boot_ms()))
         return ACCEPTED, None
     name = STREAM_IDS.get(int(p[0]))
     if name is None:

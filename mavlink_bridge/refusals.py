@@ -1,11 +1,11 @@
 """What a refused or failed request is answered: as its protocol says, if it says (a
-COMMAND_ACK, a MISSION_ACK with the field's error; a STATUSTEXT saying why)."""
+COMMAND_ACK, a MISSION_ACK with the field's error, an FTP NAK; a STATUSTEXT saying why)."""
 
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from . import command_protocol, wire
+from . import command_protocol, ftp, wire
 
 
 def refuse(b, link, msg, r: wire.Refusal) -> None:
@@ -18,6 +18,9 @@ def refuse(b, link, msg, r: wire.Refusal) -> None:
         return
     if mtype in ("COMMAND_LONG", "COMMAND_INT"):
         command_protocol.ack(b, link, msg, r.code, r.text(f"Command {msg.command}", "denied"))
+        return
+    if mtype == "FILE_TRANSFER_PROTOCOL":  # the client is told by the NAK
+        ftp.nak(b, link, msg, r.code)
         return
     text = r.text("setpoint" if mtype.startswith("SET_POSITION_TARGET") else mtype)
     b.statustext(text, mavlink.MAV_SEVERITY_WARNING)
@@ -33,6 +36,8 @@ def answer_failure(b, link, msg) -> None:
     try:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             command_protocol.ack(b, link, msg, mavlink.MAV_RESULT_FAILED)
+        elif mtype == "FILE_TRANSFER_PROTOCOL":
+            ftp.nak(b, link, msg, mavlink.MAV_FTP_ERR_FAIL)
         elif mtype.startswith("MISSION_"):
             b.mission_upload = None
             link.send(mavlink.MAVLink_mission_ack_message(

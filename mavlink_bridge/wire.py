@@ -5,8 +5,9 @@ every numeric field it uses, checked before use.
 Kinds (by message id, from the frame's header):
 
 - ``count``: HEARTBEAT, REQUEST_DATA_STREAM: counted, never decoded;
-- ``read``: PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST: answered by the
-  receiver at once, within a budget of answers a second (``READ_ANSWERS_PER_S``);
+- ``read``: PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST, and MAVLink FTP
+  (FILE_TRANSFER_PROTOCOL, read-only): answered by the receiver at once, within a budget
+  of answers a second (``READ_ANSWERS_PER_S``; an FTP request costs a burst's answers);
 - ``control``: commands, mode changes, parameter writes, the mission protocol: queued in
   arrival order per source (system, component) for the master's thread (inbox.py);
 - ``latest``: setpoints and the joystick: only the latest frame per source is kept, and
@@ -36,6 +37,7 @@ MAX_STREAM_BUFFER = 1 << 16  # bytes kept of a byte stream's unparsed tail at mo
 KINDS_BY_NAME = {
     "HEARTBEAT": "count", "REQUEST_DATA_STREAM": "count",
     "PARAM_REQUEST_READ": "read", "PARAM_REQUEST_LIST": "read", "MISSION_REQUEST_LIST": "read",
+    "FILE_TRANSFER_PROTOCOL": "read",
     "COMMAND_LONG": "control", "COMMAND_INT": "control", "SET_MODE": "control",
     "PARAM_SET": "control", "MISSION_COUNT": "control", "MISSION_ITEM": "control",
     "MISSION_ITEM_INT": "control", "MISSION_REQUEST": "control",
@@ -47,6 +49,10 @@ KINDS_BY_NAME = {
 KINDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): k for n, k in KINDS_BY_NAME.items()}
 NAMES = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in KINDS_BY_NAME}
 PARAM_REQUEST_LIST_ID = mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST
+#: MAVLink FTP: data bytes of a request or answer at most (251 - the 12-byte header), and
+#: the answers to one burst read at most (what a request costs of the read budget)
+FTP_DATA_MAX, FTP_BURST_PACKETS = 239, 16
+READ_COST = {mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: FTP_BURST_PACKETS}
 #: Where the target system byte of a ``latest`` message is in its payload (MAVLink orders
 #: fields by size): a slot is kept per message and target, so that setpoints for another
 #: vehicle on the same link do not replace this vehicle's.
@@ -201,12 +207,17 @@ FIELDS = {
     "MISSION_REQUEST_LIST": {}, "MISSION_REQUEST": {}, "MISSION_REQUEST_INT": {},
     "MISSION_CLEAR_ALL": {}, "MISSION_SET_CURRENT": {}, "HEARTBEAT": {},
     "REQUEST_DATA_STREAM": {},
+    "FILE_TRANSFER_PROTOCOL": {},  # the header inside the payload: FTP_HEADER
     # commands and mission items: COMMAND_PARAMS, ITEM_PARAMS, item_refusal
     "COMMAND_LONG": {}, "COMMAND_INT": {}, "MISSION_ITEM": {}, "MISSION_ITEM_INT": {},
 }
 SETPOINT_GLOBAL_FRAMES = frozenset({C.MAV_FRAME_GLOBAL_INT, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
                                     C.MAV_FRAME_GLOBAL, C.MAV_FRAME_GLOBAL_RELATIVE_ALT})
 MISSION_CODES = {"count": C.MAV_MISSION_NO_SPACE}
+#: MAVLink FTP's header fields (byte offset in the payload, range, the NAK's error); the
+#: opcode, session and offset are answered by the server (UnknownCommand, InvalidSession,
+#: EOF)
+FTP_HEADER = {"size": (4, Range(0, FTP_DATA_MAX), C.MAV_FTP_ERR_INVALIDDATASIZE)}
 
 
 def _used(msg, when) -> bool:
@@ -243,6 +254,12 @@ def refusal(msg) -> Refusal | None:
                 name = ("x", "y", "z")[i - 4] if mtype == "COMMAND_INT" and i >= 4 else \
                     f"param{i + 1}"
                 return Refusal(name, p[i], C.MAV_RESULT_DENIED)
+        return None
+    if mtype == "FILE_TRANSFER_PROTOCOL":
+        for name, (at, rng, code) in FTP_HEADER.items():
+            v = msg.payload[at] if len(msg.payload) > at else 0
+            if not rng.ok(v):
+                return Refusal(name, v, code)
         return None
     for name, (rng, when) in FIELDS.get(mtype, {}).items():
         if _used(msg, when):

@@ -45,7 +45,8 @@ HANDLED = ["HEARTBEAT", "REQUEST_DATA_STREAM", "PARAM_REQUEST_READ", "PARAM_REQU
            "PARAM_SET", "MISSION_REQUEST_LIST", "COMMAND_LONG", "COMMAND_INT", "SET_MODE",
            "MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT", "MISSION_REQUEST",
            "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT",
-           "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "MANUAL_CONTROL"]
+           "SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT", "MANUAL_CONTROL",
+           "FILE_TRANSFER_PROTOCOL"]
 #: The commands it supports (docs/mavlink.md), by MAVLink number
 COMMANDS = [400, 22, 21, 20, 176, 300, 192, 511, 512, 519, 520, 410, 178]
 MODES = {"manual", "stabilized", "altctl", "posctl", "offboard", "takeoff", "hold", "mission",
@@ -245,6 +246,9 @@ def test_any_value_in_any_field_is_contained_and_the_vehicle_answers(flying, msg
             assert acks(sent, m.command), f"no COMMAND_ACK for {m}"
         if m.get_type() == "PARAM_SET":
             assert of_type(sent, "PARAM_VALUE") or of_type(sent, "PARAM_ERROR"), m
+        if m.get_type() == "FILE_TRANSFER_PROTOCOL" and \
+                b.counters["read_limited"] == limited:  # an ACK or a NAK (MAVLink FTP)
+            assert of_type(sent, "FILE_TRANSFER_PROTOCOL"), m
     if b.counters["read_limited"] > limited:
         # the examples' parameter lists (one answer per parameter each) spent this
         # source's budget of read answers (links.READ_ANSWERS_*): the read below is
