@@ -3,7 +3,8 @@
 One MAVProxy session (module fixture, bounded in time) against ``quadcosim serve`` of the
 hover scenario: it sees the vehicle, lists the parameters, sets a REAL32 and two INT32
 ones, arms (``arm throttle``), takes off (``takeoff 0.5``), loads a QGC WPL 110 file of
-three waypoints (``wp load``) and lists them back (``wp list``). A UDP relay between the
+three waypoints (``wp load``) and lists them back (``wp list``), then loads its ftp module
+and reads the component metadata files (``ftp get``, ``ftp list``). A UDP relay between the
 vehicle and MAVProxy records what each side sent. Each test then judges one step by
 MAVProxy's output, by what went over the wire and by the vehicle's state. Last, the
 vehicle's .tlog is read back with pymavlink (``mavlogdump.py`` and ``mavutil``) and
@@ -293,6 +294,15 @@ def session(tmp_path_factory):
             steps["wp_float_sent"] = mp.expect(r"Sent all \d+ waypoints", 4, n)
             steps["wp_float_ack"] = mp.expect(r"Got MISSION_ACK: TYPE_MISSION: \w+", 1, n)
             rec["mission_upload_pending"] = b.mission_upload is not None
+            # MAVLink FTP: the component metadata files (the module loaded only now, so
+            # that the parameters above came by PARAM_REQUEST_LIST, not by its FTP attempt)
+            mp.send("module load ftp")
+            for name in ("general.json", "parameters.json"):
+                n = mp.send(f"ftp get /{name} {tmp / name}")
+                steps[f"ftp_{name}"] = mp.expect(rf"Wrote \d+ bytes to \S*{name}", 5, n)
+            n = mp.send("ftp list /")
+            steps["ftp_list"] = mp.expect(r"Total size", 3, n)
+            rec["ftp_list"] = mp.find(r"^\s+(\S+)\t(\d+)$", n)
             rec["armed_at_end"] = b.armed
             rec["params"] = dict(b.params.values)
             rec["statustexts"] = list(b.statustexts)
@@ -435,6 +445,33 @@ def test_the_vehicle_took_everything_mavproxy_sent(session):
                    if m.result != mavlink.MAV_RESULT_ACCEPTED]
     assert not unsupported
     assert session["mavproxy_killed"] is False  # SIGTERM and a newline end it
+
+
+def test_mavproxy_ftp_reads_the_component_metadata(session):
+    """``ftp get`` of general.json and of the parameter file it names, ``ftp list /``:
+    MAVProxy's own FTP client (the ftp module) against the vehicle's server."""
+    import json
+
+    from test_mavlink_ftp import mavlink_crc32
+
+    s, tmp, out = session["steps"], session["tmp"], session["mavproxy_output"]
+    assert s["ftp_general.json"] and s["ftp_parameters.json"], out
+    general = (tmp / "general.json").read_bytes()
+    params = (tmp / "parameters.json").read_bytes()
+    (entry,) = json.loads(general)["metadataTypes"]
+    assert entry["uri"].endswith("parameters.json")
+    assert entry["fileCrc"] == mavlink_crc32(params)
+    # the parameters MAVProxy listed over the parameter protocol, with their types
+    values = {m.param_id: m.param_type for m in session["relay"].vehicle_sent("PARAM_VALUE")}
+    meta = {p["name"]: p["type"] for p in json.loads(params)["parameters"]}
+    assert set(meta) == set(values)
+    assert all(meta[n] == ("Int32" if t == mavlink.MAV_PARAM_TYPE_INT32 else "Float")
+               for n, t in values.items())
+    assert s["ftp_list"], out
+    assert {m[1]: int(m[2]) for m in session["ftp_list"]} == {
+        "general.json": len(general), "parameters.json": len(params)}
+    ftp = session["relay"].gcs_sent("FILE_TRANSFER_PROTOCOL")
+    assert ftp and all(m.target_system == 1 for m in ftp)
 
 
 def read_tlog(path: Path):
