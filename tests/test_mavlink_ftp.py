@@ -24,12 +24,13 @@ What is expected comes from the protocols, not from the server's code:
 
 from __future__ import annotations
 
+import itertools
 import json
 import struct
 import time
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
@@ -100,13 +101,13 @@ def vehicle():
     v.close()
 
 
-def _pace(v):
+def _pace(v, need=20):
     """Wait for this source's budget of read answers (links.READ_ANSWERS_*) to have room
     for a request, as a client's timeout would (the budget is not what is tested here)."""
     for bucket in list(v.bridge.reception._source_reads.values()):
         bucket.take(0)  # refill to now
-        if bucket.tokens < 20:
-            time.sleep((20 - bucket.tokens) / links.READ_ANSWERS_PER_S_PER_SOURCE)
+        if bucket.tokens < need:
+            time.sleep((need - bucket.tokens) / links.READ_ANSWERS_PER_S_PER_SOURCE + 0.01)
 
 
 def exchange(v, *frames_) -> list[Answer]:
@@ -129,8 +130,13 @@ def one(v, *args, **kw) -> Answer:
     return a
 
 
+_RESETS = itertools.count(1001, 2)
+
+
 def reset(v):
-    assert one(v, 1000, 0, RESET).opcode == ACK
+    """ResetSessions, each time with a new seq (the same seq again would be taken for a
+    retransmission, and answered without acting again)."""
+    assert one(v, next(_RESETS) % 65536, 0, RESET).opcode == ACK
 
 
 def open_ro(v, path, seq=10, session=0) -> tuple[int, int]:
@@ -312,18 +318,53 @@ def test_a_repeated_request_gets_the_same_answer(vehicle):
     assert one(v, 58, 0, TERMINATE).error == ERR["InvalidSession"]  # a new one: closed
 
 
-@settings(max_examples=60, deadline=None, derandomize=True,
+OPCODES = st.one_of(st.sampled_from([READ, BURST, LIST, OPEN, TERMINATE, RESET, NONE]),
+                    st.sampled_from(list(range(16)) + [128, 129, 255]), st.integers(0, 255))
+EDGES_8 = st.one_of(st.sampled_from([0, 1, 238, 239, 240, 255]), st.integers(0, 255))
+EDGES_32 = st.one_of(st.sampled_from([0, 1, 187, 188, 239, 2**31, 2**32 - 1]),
+                     st.integers(0, 2**32 - 1))
+
+
+@st.composite
+def hostile_payload(draw):
+    """A payload with any header (seq, session, opcode, size, req_opcode, burst_complete,
+    pad, offset: edge values and any) and any data, or any bytes at all."""
+    head = struct.pack(HEADER, draw(st.integers(0, 65535)), draw(EDGES_8), draw(OPCODES),
+                       draw(EDGES_8), draw(EDGES_8), draw(EDGES_8), draw(EDGES_8),
+                       draw(EDGES_32))
+    body = draw(st.one_of(st.sampled_from([b"/general.json", b"/parameters.json", b"/",
+                                           b"/general.json\0junk", b"../" * 80]),
+                          st.binary(max_size=239)))
+    return head + body if draw(st.integers(0, 4)) else draw(st.binary(max_size=251))
+
+
+def _edge(opcode, size, offset, data=b""):
+    return struct.pack(HEADER, 7, 3, opcode, size, 0, 0, 0, offset) + data
+
+
+@settings(max_examples=40, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
-@given(st.binary(min_size=0, max_size=251), st.sampled_from([0, 0, 1, 255]))
+@given(hostile_payload(), st.sampled_from([0, 0, 1, 255]))
+@example(_edge(READ, 0, 2**32 - 1), 0)
+@example(_edge(BURST, 239, 2**32 - 1), 0)
+@example(_edge(READ, 255, 0), 0)
+@example(_edge(BURST, 0, 0), 0)
+@example(_edge(BURST, 1, 187), 0)
+@example(_edge(LIST, 0, 2**32 - 1), 0)
+@example(_edge(OPEN, 0, 0), 0)
 def test_a_hostile_payload_gets_a_nak_or_an_ack_never_an_exception(vehicle, payload, net):
+    """After opening a session numbered as the payload's (so that reads reach a file),
+    any payload is answered: an ACK or a NAK, in sequence, or a burst of them."""
     v = vehicle
     raw = payload.ljust(12, b"\0")
-    seq, opcode = struct.unpack_from("<H", raw)[0], raw[3]
+    seq, session, opcode = struct.unpack_from("<H", raw)[0], raw[2], raw[3]
+    reset(v)
+    open_ro(v, "/general.json", seq=seq ^ 0x5555, session=session)
     frame = bytes(C.MAVLink_file_transfer_protocol_message(
         net, 1, 1, list(payload.ljust(251, b"\0"))).pack(GCS))
     answers = exchange(v, frame)
     assert v.bridge.counters["failures"] == 0
-    assert 1 <= len(answers) <= 64, answers
+    assert 1 <= len(answers) <= 17, answers  # one, or a burst of 16 and its EOF
     for i, a in enumerate(answers):
         assert a.opcode in (ACK, NAK) and a.req_opcode == opcode, a
         assert a.seq == (seq + 1 + i) % 65536 and a.size <= 239
@@ -385,14 +426,15 @@ GENERAL_SCHEMA = {
 def param_list(v) -> dict:
     """name -> (MAV_PARAM_TYPE, value) from the vehicle's PARAM_REQUEST_LIST answer (INT32
     bytewise, as PX4 sends them)."""
-    sent = v.step(bytes(C.MAVLink_param_request_list_message(1, 1).pack(GCS)))
+    _pace(v, len(v.bridge.params.order) + 20)
+    sent = [m for m in v.step(bytes(C.MAVLink_param_request_list_message(1, 1).pack(GCS)))
+            if m.get_type() == "PARAM_VALUE"]
     out = {}
     for m in sent:
-        if m.get_type() == "PARAM_VALUE":
-            value = m.param_value
-            if m.param_type == C.MAV_PARAM_TYPE_INT32:
-                value = struct.unpack("<i", struct.pack("<f", value))[0]
-            out[m.param_id] = (m.param_type, value)
+        value = m.param_value
+        if m.param_type == C.MAV_PARAM_TYPE_INT32:
+            value = struct.unpack("<i", struct.pack("<f", value))[0]
+        out[m.param_id] = (m.param_type, value)
     assert out and len(out) == sent[0].param_count
     return out
 
