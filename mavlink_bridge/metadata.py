@@ -5,7 +5,8 @@ serves over MAVLink FTP (ftp.py), and the messages that point to them.
   vehicle has, each with its URI and the CRC of its file: here type 1 (parameters);
 - ``parameters.json`` (COMP_METADATA_TYPE_PARAMETER, mavlink's parameter.schema.json in
   the version 1 that QGroundControl reads): every parameter of the store with its type,
-  description, units, range, default and, for an enumerated one, its values;
+  description, units, range, default, group (the name's prefix, in the category
+  "Standard", as QGroundControl groups PX4's) and, for an enumerated one, its values;
 - ``COMPONENT_METADATA`` (397) and the older ``COMPONENT_INFORMATION`` (395), answered to
   MAV_CMD_REQUEST_MESSAGE: the URI of general.json (``mftp://[;comp=1]general.json``) and
   its CRC. QGroundControl asks for 397 first and for 395 when 397 is refused.
@@ -63,7 +64,8 @@ def parameter_entry(spec: ParamSpec) -> dict:
     integer = spec.type == INT32
     number = int if integer else float
     entry = {"name": spec.name, "type": JSON_TYPES.get(spec.type, "Float"),
-             "shortDesc": spec.description, "group": spec.name.split("_", 1)[0],
+             "shortDesc": spec.description, "category": "Standard",
+             "group": spec.name.split("_", 1)[0],
              "default": number(spec.default), "min": number(spec.min),
              "max": number(spec.max)}
     if spec.units:

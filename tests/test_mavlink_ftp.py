@@ -299,6 +299,32 @@ def test_sessions_are_bounded_and_numbered_as_asked(vehicle):
     reset(v)
 
 
+def test_an_idle_session_is_taken_back_for_a_new_open():
+    """With every session open, one unused for SESSION_IDLE_S goes to a new open (a client
+    that vanished mid-download does not keep the server full); sooner, none does."""
+    from quadcosim.mavlink_bridge import ftp
+
+    now = [0.0]
+    server = ftp.Server({"f": b"x" * 10}, clock=lambda: now[0])
+
+    def ask(seq, session, opcode, data=b"", size=None):
+        (a,) = (Answer(type("M", (), {"payload": p})) for p in server.answer(
+            struct.pack(HEADER, seq, session, opcode, len(data) if size is None else size,
+                        0, 0, 0, 0) + data, "src"))
+        return a
+
+    for s in range(ftp.MAX_SESSIONS):
+        assert ask(2 * s, s, OPEN, b"f").session == s
+        now[0] += 1.0
+    now[0] = ftp.SESSION_IDLE_S - 0.5  # session 0 (opened at 0) idle for just under
+    assert ask(20, 9, OPEN, b"f").error == ERR["NoSessionsAvailable"]
+    assert ask(22, 1, READ, size=4).opcode == ACK  # session 1 used: 0 is the idlest
+    now[0] += 1.5
+    assert ask(24, 9, OPEN, b"f").session == 9
+    assert ask(26, 0, READ, size=4).error == ERR["InvalidSession"]  # taken back
+    assert ask(28, 1, READ, size=4).opcode == ACK
+
+
 def test_a_repeated_request_gets_the_same_answer(vehicle):
     """A client that lost an answer sends the request again with the same seq: the
     vehicle answers the same, and does not act twice (QGC, MAVProxy, pymavlink retry so)."""
