@@ -251,7 +251,7 @@ class Reception:
             return
         if kind == "read":
             cost = len(self.bridge.params.order) if msg_id == wire.PARAM_REQUEST_LIST_ID \
-                else wire.READ_COST.get(msg_id, 1)
+                else wire.read_cost(frame, msg_id)
             bucket = self._source_reads.get(source)
             if bucket is None:
                 bucket = self._source_reads[source] = TokenBucket(

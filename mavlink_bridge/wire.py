@@ -7,7 +7,7 @@ Kinds (by message id, from the frame's header):
 - ``count``: HEARTBEAT, REQUEST_DATA_STREAM: counted, never decoded;
 - ``read``: PARAM_REQUEST_READ, PARAM_REQUEST_LIST, MISSION_REQUEST_LIST, and MAVLink FTP
   (FILE_TRANSFER_PROTOCOL, read-only): answered by the receiver at once, within a budget
-  of answers a second (``READ_ANSWERS_PER_S``; an FTP request costs a burst's answers);
+  of answers a second (``READ_ANSWERS_PER_S``; an FTP burst read costs its answers);
 - ``control``: commands, mode changes, parameter writes, the mission protocol: queued in
   arrival order per source (system, component) for the master's thread (inbox.py);
 - ``latest``: setpoints and the joystick: only the latest frame per source is kept, and
@@ -50,9 +50,19 @@ KINDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): k for n, k in KINDS_BY_NAME.it
 NAMES = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}"): n for n in KINDS_BY_NAME}
 PARAM_REQUEST_LIST_ID = mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST
 #: MAVLink FTP: data bytes of a request or answer at most (251 - the 12-byte header), and
-#: the answers to one burst read at most (what a request costs of the read budget)
+#: the answers to one burst read at most (what a burst request costs of the read budget)
 FTP_DATA_MAX, FTP_BURST_PACKETS = 239, 16
-READ_COST = {mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: FTP_BURST_PACKETS}
+FTP_ID, FTP_BURST = mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL, 15
+
+
+def read_cost(frame, msg_id: int) -> int:
+    """The answers a read other than PARAM_REQUEST_LIST may take: an FTP burst's
+    FTP_BURST_PACKETS (its opcode read from the frame: the payload's 7th byte), else 1."""
+    if msg_id != FTP_ID:
+        return 1
+    start = 10 if frame[0] == V2 else 6
+    i = start + 6  # target network, system, component, then the FTP header's opcode
+    return FTP_BURST_PACKETS if i < start + frame[1] and frame[i] == FTP_BURST else 1
 #: Where the target system byte of a ``latest`` message is in its payload (MAVLink orders
 #: fields by size): a slot is kept per message and target, so that setpoints for another
 #: vehicle on the same link do not replace this vehicle's.

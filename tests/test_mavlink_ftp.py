@@ -344,6 +344,29 @@ def test_a_repeated_request_gets_the_same_answer(vehicle):
     assert one(v, 58, 0, TERMINATE).error == ERR["InvalidSession"]  # a new one: closed
 
 
+def test_ftp_requests_spend_the_read_budget():
+    """FTP requests are reads (answered by the receiver at once) within the per-source
+    budget of read answers (links.READ_ANSWERS_BURST): a burst read costs the 16 answers
+    it may take, any other request one; the rest are dropped unanswered and counted."""
+    v = SteppedVehicle()
+    try:
+        budget = links.READ_ANSWERS_BURST
+        session, _ = open_ro(v, "/parameters.json")
+        reads = [request(100 + 2 * i, session, READ, size=10, offset=i) for i in range(200)]
+        answered = exchange(v, *reads)
+        assert len(answered) == 200 and v.bridge.counters["read_limited"] == 0
+        time.sleep(budget / links.READ_ANSWERS_PER_S_PER_SOURCE + 0.05)  # refilled
+        bursts = [request(1000 + 40 * i, session, BURST, size=239) for i in range(60)]
+        t0 = time.monotonic()
+        answered = exchange(v, *bursts)
+        refilled = (time.monotonic() - t0) * links.READ_ANSWERS_PER_S_PER_SOURCE  # meanwhile
+        n_bursts = len({a.seq - a.offset // 239 for a in answered})
+        assert budget // 16 <= n_bursts <= (budget + refilled) // 16, (n_bursts, refilled)
+        assert v.bridge.counters["read_limited"] == 60 - n_bursts
+    finally:
+        v.close()
+
+
 OPCODES = st.one_of(st.sampled_from([READ, BURST, LIST, OPEN, TERMINATE, RESET, NONE]),
                     st.sampled_from(list(range(16)) + [128, 129, 255]), st.integers(0, 255))
 EDGES_8 = st.one_of(st.sampled_from([0, 1, 238, 239, 240, 255]), st.integers(0, 255))
@@ -398,6 +421,49 @@ def test_a_hostile_payload_gets_a_nak_or_an_ack_never_an_exception(vehicle, payl
             assert a.size == 1 and a.data[0] in ERR.values(), a
     if raw[4] > 239:
         assert answers[0].error == ERR["InvalidDataSize"]
+
+
+class _Master:
+    """What pymavlink's MAVFTP client needs of a connection, over the in-process vehicle:
+    each frame it writes is one communication point; the answers wait for recv_match."""
+
+    source_system, source_component = 255, 190
+
+    def __init__(self, v):
+        self.v = v
+        self.mav = mavlink.MAVLink(self, 255, 190)
+        self.answers: list = []
+        self.parser = mavlink.MAVLink(None)
+
+    def write(self, buf):
+        _pace(self.v)
+        for m in self.v.step(bytes(buf)):
+            if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+                self.answers.append(self.parser.decode(bytearray(m.pack(WIRE_OUT))))
+
+    def recv_match(self, type=None, blocking=False, timeout=None):
+        return self.answers.pop(0) if self.answers else None
+
+
+def test_pymavlink_mavftp_client_reads_and_lists(vehicle):
+    """pymavlink's own FTP client (pymavlink.mavftp.MAVFTP: bursts of 80 bytes, its own
+    session and gap handling) gets both files and lists the directory."""
+    from pymavlink import mavftp
+
+    reset(vehicle)
+    client = mavftp.MAVFTP(_Master(vehicle), 1, 1)
+    got = {}
+    for name in ("general.json", "parameters.json"):
+        client.cmd_get([f"/{name}", "-"], callback=lambda fh, n=name: got.update({n: fh.read()}))
+        assert client.process_ftp_reply("OpenFileRO", timeout=10).error_code == 0
+    assert got["general.json"] == by_general(vehicle)
+    assert got["parameters.json"] == burst_all(vehicle, "/parameters.json")[0]
+    assert client.cmd_list(["/"]).error_code == 0
+    assert {(e.name, e.size_b) for e in client.list_result} == {
+        ("general.json", len(got["general.json"])),
+        ("parameters.json", len(got["parameters.json"]))}
+    assert json.loads(got["general.json"])["metadataTypes"][0]["fileCrc"] == \
+        mavlink_crc32(got["parameters.json"])
 
 
 # ---- the metadata ------------------------------------------------------------------------
