@@ -272,8 +272,7 @@ class MavlinkBridge(Observer):
 
     # ---- handling ------------------------------------------------------------------
     def handle(self, link: Link, msg) -> None:
-        """Check the fields a handler uses (wire.refusal), then run it; any failure is
-        contained."""
+        """Check the fields a handler uses (wire.refusal), then run it; contain failures."""
         mtype = msg.get_type()
         handler = DISPATCH.get(mtype)
         if handler is None:
@@ -289,8 +288,7 @@ class MavlinkBridge(Observer):
             refusals.answer_failure(self, link, msg)
 
     def contained(self, kind: str, e: BaseException) -> None:
-        """Count a failure and log it the first time its kind (where, exception type)
-        occurs; the vehicle goes on."""
+        """Count a failure; log it the first time its kind (where, exception type) occurs."""
         key = f"{kind}:{type(e).__name__}"
         self.counters["failures"] += 1
         if key in self._failures:

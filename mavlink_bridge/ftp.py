@@ -29,6 +29,7 @@ session, for RETRANSMIT_S (so a repeated OpenFileRO does not open a second sessi
 from __future__ import annotations
 
 import struct
+import threading
 import time
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -174,12 +175,18 @@ class Server:
         return ack(body)
 
 
+_MADE = threading.Lock()
+
+
 def server(b) -> Server:
-    """The bridge's FTP server, made at the first use (the same files each time: the
-    parameter table does not change while the vehicle runs)."""
-    s = getattr(b, "ftp_server", None)
-    if s is None:
-        s = b.ftp_server = Server(metadata.files([b.params.specs[n] for n in b.params.order]))
+    """The bridge's FTP server, made at its first use (by the receiver's thread for a
+    request, or the master's for COMPONENT_METADATA: whichever comes first); its files do
+    not change while the vehicle runs (the parameter table is fixed)."""
+    with _MADE:
+        s = getattr(b, "ftp_server", None)
+        if s is None:
+            table = [b.params.specs[n] for n in b.params.order]
+            s = b.ftp_server = Server(metadata.files(table))
     return s
 
 
