@@ -13,6 +13,7 @@ inequalities (42), (47), (54)); a rejected set keeps the value and says why.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
@@ -39,24 +40,22 @@ class ParamSpec:
     max: float
     description: str
     choices: tuple[int, ...] | None = None  # the values an enumerated INT32 may take
-    units: str = ""  # SI, as ground stations spell them ("m", "m/s", "s"); UNITS if unset
+    #: SI, as ground stations spell them ("m", "m/s", "s"); unless given: UNITS, else
+    #: what the description states in brackets ("Takeoff altitude [m]"), else none
+    units: str = ""
 
     def __post_init__(self):
-        if not self.units and self.name in UNITS:
-            object.__setattr__(self, "units", UNITS[self.name])
+        if not self.units:
+            stated = re.search(r"\[([^\]]+)\]", self.description)
+            units = UNITS.get(self.name) or (stated[1] if stated else "")
+            object.__setattr__(self, "units", units)
 
 
-#: The units of the parameters that have some (ParamSpec.units when not given); a gain of
-#: (25) or (26) in 1/s or 1/s^2 (r1 and tau~psi are accelerations); "norm" is a fraction
-#: of 1 (shown in percent).
+#: The units of parameters whose description states none: a gain of (25) or (26) in 1/s
+#: or 1/s^2 (r1 and tau~psi are accelerations); "norm", a fraction of 1 (shown in percent).
 UNITS = {
     "QC_A_Z1": "1/s", "QC_A_Z2": "1/s^2", "QC_A_PSI1": "1/s", "QC_A_PSI2": "1/s^2",
-    "MIS_TAKEOFF_ALT": "m", "QC_MIS_SPEED": "m/s", "QC_ACC_RAD": "m",
-    "QC_MAN_TAU_MAX": "rad/s^2", "COM_RC_LOSS_T": "s", "COM_DL_LOSS_T": "s",
-    "GF_MAX_HOR_DIST": "m", "GF_MAX_VER_DIST": "m", "RTL_RETURN_ALT": "m",
-    "MPC_XY_VEL_MAX": "m/s", "BAT1_V_CHARGED": "V", "BAT1_V_EMPTY": "V",
     "BAT_LOW_THR": "norm", "BAT_CRIT_THR": "norm", "BAT_EMERGEN_THR": "norm",
-    "RTL_LAND_DELAY": "s",
 }
 
 

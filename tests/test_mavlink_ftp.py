@@ -596,18 +596,24 @@ def test_parameter_ranges_and_values_are_what_the_vehicle_accepts(vehicle, serve
                 assert accepted == list(range(int(lo), int(hi) + 1)), p
 
 
+#: Units as PX4's parameter reference gives them for its parameters, and for the
+#: simulation's own: the gains of (25), (26) (r1 and tau~psi are accelerations: a_1
+#: multiplies a rate, a_2 an error), speeds, distances, the stick's tau~
+UNITS = {"MIS_TAKEOFF_ALT": "m", "MPC_XY_VEL_MAX": "m/s", "COM_RC_LOSS_T": "s",
+         "COM_DL_LOSS_T": "s", "GF_MAX_HOR_DIST": "m", "GF_MAX_VER_DIST": "m",
+         "RTL_RETURN_ALT": "m", "RTL_LAND_DELAY": "s", "BAT1_V_CHARGED": "V",
+         "BAT1_V_EMPTY": "V", "BAT_LOW_THR": "norm", "BAT_CRIT_THR": "norm",
+         "BAT_EMERGEN_THR": "norm", "QC_A_Z1": "1/s", "QC_A_Z2": "1/s^2", "QC_A_PSI1": "1/s",
+         "QC_A_PSI2": "1/s^2", "QC_MIS_SPEED": "m/s", "QC_ACC_RAD": "m",
+         "QC_MAN_TAU_MAX": "rad/s^2"}
+UNITLESS = ["NAV_RCL_ACT", "GF_ACTION", "SYS_AUTOSTART", "QC_MAN_THR", "CAL_GYRO0_ID",
+            "BAT1_N_CELLS", "COM_FLTMODE1"]
+
+
 def test_units_and_descriptions(vehicle, served):
-    """The units: those a description states ("[m/s]"), the gains of (25), (26)."""
-    import re
     meta = {p["name"]: p for p in served["params"]["parameters"]}
-    for p in meta.values():
-        stated = re.search(r"\[([^\]]+)\]", p["shortDesc"])
-        if stated:
-            assert p.get("units") == stated[1], p
-    # r1 (25) and tau~psi (26) are accelerations: a_1 multiplies a rate, a_2 an error
-    assert [meta[n]["units"] for n in ("QC_A_Z1", "QC_A_Z2", "QC_A_PSI1", "QC_A_PSI2")] == \
-        ["1/s", "1/s^2", "1/s", "1/s^2"]
-    assert meta["MIS_TAKEOFF_ALT"]["units"] == "m" and meta["QC_MIS_SPEED"]["units"] == "m/s"
+    assert {n: meta[n].get("units") for n in UNITS} == UNITS
+    assert [meta[n].get("units") for n in UNITLESS] == [None] * len(UNITLESS)
     assert {e["value"]: e["description"] for e in meta["NAV_RCL_ACT"]["values"]} == \
         {0: "none", 1: "hold", 2: "return", 3: "land"}
     specs = vehicle.bridge.params.specs
