@@ -591,7 +591,8 @@ def test_parameter_ranges_and_values_are_what_the_vehicle_accepts(vehicle, serve
             if "values" in p:
                 assert [e["value"] for e in p["values"]] == accepted, p
                 assert all(e["description"] and not e["description"].isdigit()
-                           for e in p["values"]), p
+                           for e in p["values"]), \
+                    f"{name}: name its values in its description (': 0 none, 1 hold')"
             else:
                 assert accepted == list(range(int(lo), int(hi) + 1)), p
 
