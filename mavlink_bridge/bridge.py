@@ -2,7 +2,7 @@
 common dialect, PX4's conventions). The vehicle (cosim/vehicle.py) decides; the transport
 speaks the protocols, a module each: links.py (links, reception, the .tlog), streams.py
 (telemetry), param_protocol.py, mission_protocol.py, command_protocol.py, setpoints.py
-(and the joystick), modes.py (PX4's custom modes); refusals.py answers what is refused.
+(and the joystick), modes.py (PX4's custom modes), ftp.py; refusals.py answers refusals.
 
 Three threads: a receiver reads every link, classifies each frame by its header (wire.py),
 verifies signatures (signing.py), answers reads at once within a budget and queues the
@@ -31,6 +31,7 @@ from quadcosim.cosim.vehicle import CommandResult
 
 from . import command_protocol, mission_protocol, modes, param_protocol, refusals, setpoints, wire
 from .bounded import LruDict, TokenBucket
+from .ftp import on_message as ftp_message
 from .inbox import Inbox
 from .links import Link, Reception, TlogWriter, statustext_messages
 from .streams import LANDED, STREAMS, Telemetry, event_messages
@@ -71,6 +72,7 @@ DISPATCH = {
     "SET_POSITION_TARGET_LOCAL_NED": setpoints.on_local_ned,
     "SET_POSITION_TARGET_GLOBAL_INT": setpoints.on_global_int,
     "MANUAL_CONTROL": setpoints.on_manual_control,
+    "FILE_TRANSFER_PROTOCOL": ftp_message,
 }
 
 
@@ -270,8 +272,7 @@ class MavlinkBridge(Observer):
 
     # ---- handling ------------------------------------------------------------------
     def handle(self, link: Link, msg) -> None:
-        """Check the fields a handler uses (wire.refusal), then run it; any failure is
-        contained."""
+        """Check the fields a handler uses (wire.refusal), then run it; contain failures."""
         mtype = msg.get_type()
         handler = DISPATCH.get(mtype)
         if handler is None:
@@ -287,8 +288,7 @@ class MavlinkBridge(Observer):
             refusals.answer_failure(self, link, msg)
 
     def contained(self, kind: str, e: BaseException) -> None:
-        """Count a failure and log it the first time its kind (where, exception type)
-        occurs; the vehicle goes on."""
+        """Count a failure; log it the first time its kind (where, exception type) occurs."""
         key = f"{kind}:{type(e).__name__}"
         self.counters["failures"] += 1
         if key in self._failures:
