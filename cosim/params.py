@@ -149,8 +149,8 @@ def _fixed(name, type_, value, desc):
 def _described() -> list[ParamSpec]:
     """What PX4 ground stations read on their setup pages and toolbar. The RC mapping,
     mode slots, battery pack and return delay describe the simulation (fixed values);
-    the battery thresholds are settable and descriptive (the vehicle does not act on the
-    battery)."""
+    the battery thresholds are settable: the levels of the battery failsafe
+    (COM_LOW_BAT_ACT)."""
     no_rc = "no RC channel (the joystick comes as MANUAL_CONTROL, COM_RC_IN_MODE 1)"
     return [
         *(_fixed(f"RC_MAP_{axis}", INT32, 0, f"{axis.title()} RC channel: 0, {no_rc}")
@@ -162,11 +162,11 @@ def _described() -> list[ParamSpec]:
         _fixed("BAT1_V_CHARGED", REAL32, 4.2, "Cell voltage when full [V] (simulated pack)"),
         _fixed("BAT1_V_EMPTY", REAL32, 3.5, "Cell voltage when empty [V] (simulated pack)"),
         ParamSpec("BAT_LOW_THR", REAL32, 0.15, 0.12, 0.5,
-                  "Low battery level (fraction); descriptive: the vehicle does not act on it"),
+                  "Low battery level (fraction): a warning"),
         ParamSpec("BAT_CRIT_THR", REAL32, 0.07, 0.05, 0.25,
-                  "Critical battery level (fraction); descriptive"),
+                  "Critical battery level (fraction): COM_LOW_BAT_ACT acts"),
         ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, 0.03, 0.1,
-                  "Emergency battery level (fraction); descriptive"),
+                  "Emergency battery level (fraction): it lands"),
         _fixed("RTL_LAND_DELAY", REAL32, 0.0, "Return: wait over home before landing [s]: 0, "
                "it lands at once"),
     ]
