@@ -9,17 +9,18 @@ Measured, each repeat interleaved with the others, best and median over the repe
    recorder writing results.csv to a temporary folder (no figures, no progress bar). Both
    include the one-off setup (the master's wall time starts before the units' setup);
    garbage collection is left on, as in a real run.
-2. microseconds per communication step (T = 1/14 s, 100 RK4 sub-steps) of the closed loop
-   as a marginal cost: (wall time of a 2N-step run - wall time of an N-step run) / N, so
-   that the setup does not count (best: from the best run of each length; median: from
-   the medians); and of the bare fmpy loop of bench_fmu_step.py (set 4 inputs, doStep,
-   get 12 outputs through :class:`quadcosim.fmu.plant.Plant`, after warm-up); and the
-   closed loop again with the recorder writing results.csv as ``run_scenario`` sets it
-   up, timed up to the file's last line. Target: a closed-loop step with the recorder at
-   most 1.3 x the bare loop's (verdict on the ratio of the medians). Garbage collection
-   is off during these runs, as in bench_fmu_step.py. The machine's other load shows
-   most in the difference of two runs: compare the best and the median, and the
-   breakdown's sum (section 4).
+2. microseconds per communication step (T = 1/14 s; the FMU's default RK4 sub-steps per
+   T, or --substeps, the same in both loops: the bench checks the plant's solver_step)
+   of the closed loop as a marginal cost: (wall time of a 2N-step run - wall time of an
+   N-step run) / N, so that the setup does not count (best: from the best run of each
+   length; median: from the medians); and of the bare fmpy loop of bench_fmu_step.py
+   (set 4 inputs, doStep, get 12 outputs through :class:`quadcosim.fmu.plant.Plant`,
+   after warm-up); and the closed loop again with the recorder writing results.csv as
+   ``run_scenario`` sets it up, timed up to the file's last line. Target: a closed-loop
+   step with the recorder at most 1.3 x the bare loop's (verdict on the ratio of the
+   medians). Garbage collection is off during these runs, as in bench_fmu_step.py. The
+   machine's other load shows most in the difference of two runs: compare the best and
+   the median, and the breakdown's sum (section 4).
 3. the one-off setup: ``PlantUnit.setup`` (FMU instantiation and initialization, as a run
    does it), two of its parts, and the scenario's load + build.
 4. where a closed-loop step goes: a copy of ``Master.run``'s loop with
@@ -27,6 +28,7 @@ Measured, each repeat interleaved with the others, best and median over the repe
    lift-off.
 
     python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
+                                      [--substeps S]
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from quadcosim.cosim.scenario import Scenario, load
 from quadcosim.cosim.units import check_finite
 from quadcosim.fmu import build_fmu
 from quadcosim.fmu.plant import unpacked
+from quadcosim.fmu.variables import SUBSTEPS_PER_T, T_PAPER
 
 HERE = Path(__file__).resolve().parent
 SCENARIO = HERE.parent / "scenarios" / "hover.toml"
@@ -269,12 +272,22 @@ def main(argv: list[str] | None = None) -> int:
                          "the breakdown time N steps (default 10000)")
     ap.add_argument("--scenario", type=Path, default=SCENARIO,
                     help="scenario file (default scenarios/hover.toml)")
+    ap.add_argument("--substeps", type=int, default=SUBSTEPS_PER_T,
+                    help="RK4 sub-steps per T of the plant, in both loops (default: the "
+                         f"FMU's, {SUBSTEPS_PER_T})")
     args = ap.parse_args(argv)
-    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0:
-        ap.error("--steps, --repeat and --stop-time must be positive")
+    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0 or args.substeps < 1:
+        ap.error("--steps, --repeat, --stop-time and --substeps must be positive")
 
     fmu = str(build_fmu())
-    scenario = load(args.scenario, stop_time=args.stop_time)
+    scenario = load(args.scenario, [f"plant.substeps={args.substeps}"],
+                    stop_time=args.stop_time)
+    # the same RK4 step in both loops: the bare loop's solver_step is the scenario's
+    solver_step = scenario.build()[0][0].params["solver_step"]
+    fmu_step.PARAMS = {**fmu_step.PARAMS, "solver_step": T_PAPER / args.substeps}
+    if solver_step != fmu_step.PARAMS["solver_step"]:
+        raise RuntimeError(f"solver_step: closed loop {solver_step!r}, bare loop "
+                           f"{fmu_step.PARAMS['solver_step']!r}")
     cmds = fmu_step.commands(args.steps)
     n = args.steps
 
@@ -301,7 +314,8 @@ def main(argv: list[str] | None = None) -> int:
     timer_ns = timer_overhead_ns()
 
     print(f"Closed loop of {args.scenario.name} against the bare Quadrotor FMU loop, fmpy, "
-          f"T = 1/14 s, 100 RK4 sub-steps per step")
+          f"T = 1/14 s, {args.substeps} RK4 sub-steps per step in both (solver_step "
+          f"{solver_step:.6g} s)")
     print(f"{args.repeat} repeats, interleaved; N = {n} steps; FMU {fmu}")
     print(f"Python {platform.python_version()}, fmpy {fmu_step._version('fmpy')}, "
           f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}")
@@ -389,6 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'  timer overhead in the sum: 6 perf_counter_ns intervals, estimated':<62} "
           f"{6 * timer_ns / 1e3:>9.2f}")
     print(f"{'  uninstrumented marginal (section 2)':<62} {cb * 1e6:>9.2f} {cm * 1e6:>9.2f}")
+    print(f"{'  ratio of that marginal to PlantUnit.do_step (the FMU calls)':<62} "
+          f"{cb * 1e9 / min(p['plant'] for p in r['parts']):>9.2f} "
+          f"{cm * 1e9 / med['plant']:>9.2f}")
     print()
     print("The same loop with the recorder writing results.csv (as run_scenario does):")
     rb, rm = _bm([p["recorder"] for p in r["parts_rec"]])

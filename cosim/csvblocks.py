@@ -2,32 +2,122 @@
 
 :func:`rows_text` makes the CSV lines of rows of floats, each value as ``repr`` of its
 float (the shortest text that reads back to the same double: no quoting, nothing lost).
+Python's ``repr`` of a float costs about half a microsecond, some 20 microseconds for a
+row of results.csv, more than a step of the loop; orjson writes the same shortest digits
+about 20 times faster, in a notation that differs from ``repr``'s in two places only: a
+one-digit negative exponent (``1e-7`` for ``1e-07``) and the decade [1e-5, 1e-4), which
+orjson writes positionally (``0.00001`` for ``1e-05``). :func:`rows_text` takes orjson's
+text and rewrites those two cases as ``repr`` writes them; NaN and infinities (orjson's
+``null``) are left to ``repr``. Whether orjson's text, so rewritten, is ``repr``'s is
+checked once, on the first use, over a probe of every decade from the subnormals to the
+largest doubles and random bit patterns: if it is not (another orjson, or none), every
+block is made with ``repr``.
 
 Run as a script (``python csvblocks.py PATH NCOLS``), this file is the helper: it reads
 blocks from stdin until it closes (each an 8-byte little-endian length, then that many
 bytes of native float64, rows of NCOLS values), appends each to PATH as text and flushes
 it; a block cut short (its sender killed) is dropped. It imports the standard library
-only, so that it starts in a few milliseconds.
+and orjson only, so that it starts in a few milliseconds.
 """
 
 from __future__ import annotations
 
 import os
+import random
+import re
+import struct
 import sys
 from array import array
 
+try:
+    import orjson
+except ImportError:  # pragma: no cover - a dependency; without it, repr makes the text
+    orjson = None
 
-def rows_text(rows: list[list[float]]) -> str:
-    """CSV lines of rows of floats, in one pass over the whole block."""
+#: a one-digit negative exponent, as orjson writes it (repr writes two digits)
+_SHORT_EXPONENT = re.compile(rb"e-(?=\d[\],])")
+#: a value in [1e-5, 1e-4), positional in orjson's text: "0.0000" then the digits (the
+#: "0." starts a value: it follows "[", "," or "-")
+_POSITIONAL_E5 = re.compile(rb"0\.0000(?<=[\[,-]0\.0000)([1-9])(\d*)")
+
+
+def _e5(m: re.Match) -> bytes:
+    """d.ddde-05, as repr writes a value of [1e-5, 1e-4): the same digits."""
+    return m[1] + b"." + m[2] + b"e-05" if m[2] else m[1] + b"e-05"
+
+
+def rows_text_repr(rows: list[list[float]]) -> str:
+    """CSV lines of rows of floats with ``repr``, in one pass over the whole block."""
     if not rows:
         return ""
     text = repr(rows)  # [[a, b, ...], [c, d, ...]]: repr of each float
     return text[2:-2].replace("], [", "\n").replace(", ", ",") + "\n"
 
 
+def _rows_bytes_orjson(rows: list[list[float]]) -> bytes | None:
+    """The CSV lines as bytes from orjson's text, or None where orjson cannot write a
+    value as repr does (NaN, infinities)."""
+    text = orjson.dumps(rows)  # [[a,b,...],[c,d,...]]
+    if b"null" in text:
+        return None
+    text = _SHORT_EXPONENT.sub(b"e-0", text)
+    text = _POSITIONAL_E5.sub(_e5, text)
+    return text[2:-2].replace(b"],[", b"\n") + b"\n"
+
+
+def _probe() -> list[float]:
+    """Doubles of every decade (several mantissas, both signs), the edges of repr's
+    notations, and random bit patterns (a fixed seed)."""
+    out = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308,
+           1e-5, 1e-4, 1e15, 1e16, 1e17, 9999999999999998.0, 1e22, 0.1 + 0.2]
+    for e in range(-323, 309):
+        for m in (1.0, 1.5, 9.999999999999999, 1.2345678901234567):
+            v = m * 10.0**e
+            out += (v, -v)
+    rng = random.Random(20260101)
+    for _ in range(1000):
+        (v,) = struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))
+        if v == v and abs(v) != float("inf"):
+            out.append(v)
+    out += [rng.uniform(-1e-3, 1e-3) for _ in range(500)]
+    return [v for v in out if abs(v) != float("inf")]
+
+
+_fast: bool | None = None  # orjson's rewritten text checked equal to repr's (None: not yet)
+
+
+def fast_text_available() -> bool:
+    """Whether :func:`rows_text` takes orjson's text (checked on the first call)."""
+    global _fast
+    if _fast is None:
+        ok = orjson is not None
+        if ok:
+            probe = _probe()
+            rows = [probe[i:i + 7] for i in range(0, len(probe), 7)]
+            ok = _rows_bytes_orjson(rows) == rows_text_repr(rows).encode()
+        _fast = ok
+    return _fast
+
+
+def rows_bytes(rows: list[list[float]]) -> bytes:
+    """:func:`rows_text` as bytes (ASCII)."""
+    if not rows:
+        return b""
+    if fast_text_available():
+        text = _rows_bytes_orjson(rows)
+        if text is not None:
+            return text
+    return rows_text_repr(rows).encode()
+
+
+def rows_text(rows: list[list[float]]) -> str:
+    """CSV lines of rows of floats, each value as ``repr`` writes it, one line per row."""
+    return rows_bytes(rows).decode("ascii")
+
+
 def main(path: str, ncols: int) -> int:
     inp = sys.stdin.buffer
-    with open(path, "a", newline="") as f:
+    with open(path, "ab") as f:
         while True:
             head = inp.read(8)
             if len(head) < 8:
@@ -37,7 +127,7 @@ def main(path: str, ncols: int) -> int:
             if len(body) < size:
                 break
             v = array("d", body).tolist()
-            f.write(rows_text([v[i:i + ncols] for i in range(0, len(v), ncols)]))
+            f.write(rows_bytes([v[i:i + ncols] for i in range(0, len(v), ncols)]))
             f.flush()
         os.fsync(f.fileno())
     return 0

@@ -54,20 +54,21 @@ def format_rows(table: np.ndarray) -> str:
 class Recorder(Observer):
     """Writes results.csv as the run goes and keeps the columns for the summary.
 
-    Each communication point costs a copy of the output lists of the recorded units;
-    every ``flush_every`` rows the rows gathered are turned into one float64 block
-    (columns picked with numpy), written to the file as CSV text in one piece and flushed
-    (and at the end, whatever the end). ``keep=False`` keeps nothing once written (a long
-    live session's memory stays flat). The values are the units' floats: a row of
-    results.csv reads back to exactly what the units output at that point.
+    Each communication point appends the time and the output (or input) lists of the
+    recorded units to one flat list of floats; every ``flush_every`` rows the rows
+    gathered are turned into one float64 block (one conversion, then the columns picked
+    with one numpy index), written to the file as CSV text in one piece and flushed (and
+    at the end, whatever the end). ``keep=False`` keeps nothing once written (a long live
+    session's memory stays flat). The values are the units' floats: a row of results.csv
+    reads back to exactly what the units output at that point.
 
     ``background=True`` (a run as fast as possible) hands the blocks to a helper process
     that turns them into text and appends them, on another processor: the text of the
-    floats, which costs about as much as a step of the plant, leaves the loop. The file
-    is the same; ``on_stop`` returns when it is complete. The helper runs in a session of
-    its own (Ctrl-C at the terminal does not reach it) and, if the recording process dies,
-    still writes every block it received. Without ``background`` (paced, live sessions),
-    each block is on disk when ``on_step`` returns.
+    floats leaves the loop. The file is the same; ``on_stop`` returns when it is
+    complete. The helper runs in a session of its own (Ctrl-C at the terminal does not
+    reach it) and, if the recording process dies, still writes every block it received.
+    Without ``background`` (paced, live sessions), each block is on disk when ``on_step``
+    returns.
     """
 
     #: rows gathered before a block is made when nothing asks for an earlier flush
@@ -83,30 +84,31 @@ class Recorder(Observer):
         self._file = None
         self._writer: subprocess.Popen | None = None
         self._units: list = []  # the recorded output (or input) lists, in first-use order
-        self._picks: list[tuple[int, np.ndarray]] = []  # (unit position, output indices)
-        self._rows: list[tuple] = []  # (t, outputs of unit 0, outputs of unit 1, ...)
+        self._flat: list[float] = []  # rows gathered: t, unit 0's list, unit 1's list, ...
+        self._width = 1  # floats per gathered row
+        self._perm = np.zeros(1, dtype=np.intp)  # column j of a block: a gathered row's item
         self._blocks: list[np.ndarray] = []  # kept blocks, n x (1 + len(columns))
         self._lists: dict[str, list[float]] | None = None
 
     def on_start(self, master: Master) -> None:
-        units, picks = [], {}
-        for j, ref in enumerate(self.columns.values()):
+        units, perm = [], [0]
+        for ref in self.columns.values():
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
             if var in unit.OUTPUTS:
                 values, i = unit.outputs, unit.OUTPUTS.index(var)
             else:  # an input: what the unit was given at the point
                 values, i = unit.inputs, unit.INPUTS.index(var)
-            pos = next((n for n, v in enumerate(units) if v is values), None)
-            if pos is None:
-                pos = len(units)
+            if not any(v is values for v in units):
                 units.append(values)
-            picks.setdefault(pos, []).append((j + 1, i))
+            pos = next(n for n, v in enumerate(units) if v is values)
+            perm.append(1 + sum(len(v) for v in units[:pos]) + i)
         self._units = units
-        self._picks = [(u, np.array([c for c, _ in p]), np.array([i for _, i in p]))
-                       for u, p in picks.items()]
-        self._rows, self._blocks, self._lists = [], [], None
+        self._width = 1 + sum(len(v) for v in units)
+        self._perm = np.array(perm, dtype=np.intp)
+        self._flat, self._blocks, self._lists = [], [], None
         self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
+        self._limit = self._every * self._width
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
@@ -128,21 +130,21 @@ class Recorder(Observer):
         self._file = None
 
     def on_step(self, master: Master, k: int, t: float) -> None:
-        rows = self._rows
-        rows.append((t, *map(list.copy, self._units)))  # the units' lists, copied
-        if len(rows) >= self._every:
+        flat = self._flat
+        flat.append(t)
+        for values in self._units:  # the units' lists, copied
+            flat += values
+        if len(flat) >= self._limit:
             self._flush()
 
     def _flush(self) -> None:
         """The gathered rows as one block: to the file (flushed), and kept if asked."""
-        rows = self._rows
-        if not rows:
+        flat = self._flat
+        if not flat:
             return
-        self._rows = []
-        block = np.empty((len(rows), 1 + len(self.columns)))
-        block[:, 0] = [r[0] for r in rows]
-        for u, cols, idx in self._picks:
-            block[:, cols] = np.array([r[u + 1] for r in rows], dtype=float)[:, idx]
+        self._flat = []
+        rows = np.fromiter(flat, float, len(flat)).reshape(-1, self._width)
+        block = rows[:, self._perm]
         if self._writer is not None:
             data = block.tobytes()
             try:
@@ -180,7 +182,7 @@ class Recorder(Observer):
     @property
     def data(self) -> dict[str, list[float]]:
         """The recorded columns as lists of floats."""
-        if self._lists is None or self._rows:
+        if self._lists is None or self._flat:
             self._lists = {k: v.tolist() for k, v in self.arrays.items()}
         return self._lists
 
