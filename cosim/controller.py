@@ -195,12 +195,12 @@ def body_moments(theta: float, phi: float, tau) -> tuple[float, float, float]:
 
 def input_change(tr, eta_dot, tau_tilde, model: Model):
     """(15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~."""
-    J = _J(tr, model)
-    Ce = _coriolis(tr, eta_dot, model)
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = _J(tr, model)
+    c0, c1, c2 = _coriolis(tr, eta_dot, model)
     t0, t1, t2 = tau_tilde
-    return (Ce[0] + J[0][0] * t0 + J[0][1] * t1 + J[0][2] * t2,
-            Ce[1] + J[1][0] * t0 + J[1][1] * t1 + J[1][2] * t2,
-            Ce[2] + J[2][0] * t0 + J[2][1] * t1 + J[2][2] * t2)
+    return (c0 + j00 * t0 + j01 * t1 + j02 * t2,
+            c1 + j10 * t0 + j11 * t1 + j12 * t2,
+            c2 + j20 * t0 + j21 * t1 + j22 * t2)
 
 
 def _thrusts(u, M, k, l, c, sr, sy):
@@ -224,35 +224,50 @@ def _largest_share(make, lo_f, hi_f):
     return make(lo)
 
 
-def allocate(u: float, M: tuple[float, float, float], model: Model) -> tuple[list[float], int]:
+def allocation_constants(model: Model) -> tuple[float, ...]:
+    """What :func:`allocate` needs of the model, computed once: k, l, c = b / k (the
+    reaction couple per thrust of (7)), the thrust bounds k w_min^2 and k w_max^2 of (5),
+    the same widened by 1e-12 (the fit test), and the total thrust's bounds."""
+    k, l, c = model.k, model.l, model.b / model.k
+    f_lo, f_hi = k * model.w_min**2, k * model.w_max**2
+    return (k, l, c, f_lo, f_hi, f_lo - 1e-12, f_hi + 1e-12, 4 * f_lo, 4 * f_hi)
+
+
+def allocate(u: float, M: tuple[float, float, float], model: Model,
+             constants: tuple[float, ...] | None = None) -> tuple[list[float], int]:
     """Motor speeds for total thrust u and body moments M, inverting (5) and (7).
 
     Thrusts are bounded by [k w_min^2, k w_max^2]. When the demand does not fit, the yaw
     moment gives way first, then roll and pitch together; the total thrust is kept as long
     as it fits at all. Returns the speeds and a flag: 0 fitted, 1 yaw reduced, 2 roll/pitch
-    reduced (and yaw dropped).
+    reduced (and yaw dropped). ``constants``: :func:`allocation_constants` of the model,
+    if the caller keeps them.
     """
-    k, l, c = model.k, model.l, model.b / model.k
-    f_lo, f_hi = k * model.w_min**2, k * model.w_max**2
-    u = min(max(u, 4 * f_lo), 4 * f_hi)
+    k, l, c, f_lo, f_hi, lo, hi, u_lo, u_hi = constants or allocation_constants(model)
+    # min(max(u, u_lo), u_hi) and the clamps below written as comparisons (the same
+    # results, NaN included)
+    u = u_lo if u_lo > u else u
+    u = u_hi if u_hi < u else u
     flag = 0
     # _thrusts(u, M, k, l, c, 1.0, 1.0) and _fits written out (the same operations: the
     # common case, every step)
     a, bb, r, p = 0.5 * (u + M[2] / c), 0.5 * (u - M[2] / c), M[0] / l, M[1] / l
-    f = (0.5 * (a + r), 0.5 * (bb - p), 0.5 * (a - r), 0.5 * (bb + p))
-    lo, hi = f_lo - 1e-12, f_hi + 1e-12
-    if not (lo <= f[0] <= hi and lo <= f[1] <= hi and lo <= f[2] <= hi and lo <= f[3] <= hi):
+    f0, f1, f2, f3 = 0.5 * (a + r), 0.5 * (bb - p), 0.5 * (a - r), 0.5 * (bb + p)
+    if not (lo <= f0 <= hi and lo <= f1 <= hi and lo <= f2 <= hi and lo <= f3 <= hi):
         if _fits(_thrusts(u, M, k, l, c, 1.0, 0.0), f_lo, f_hi):
             flag = 1
             f = _largest_share(lambda sy: _thrusts(u, M, k, l, c, 1.0, sy), f_lo, f_hi)
         else:
             flag = 2
             f = _largest_share(lambda sr: _thrusts(u, M, k, l, c, sr, 0.0), f_lo, f_hi)
+        f0, f1, f2, f3 = f
     sq = math.sqrt
-    f0, f1, f2, f3 = f
-    w = [sq(min(max(f0, f_lo), f_hi) / k), sq(min(max(f1, f_lo), f_hi) / k),
-         sq(min(max(f2, f_lo), f_hi) / k), sq(min(max(f3, f_lo), f_hi) / k)]
-    return w, flag
+    f0 = f_lo if f_lo > f0 else f0
+    f1 = f_lo if f_lo > f1 else f1
+    f2 = f_lo if f_lo > f2 else f2
+    f3 = f_lo if f_lo > f3 else f3
+    return [sq((f_hi if f_hi < f0 else f0) / k), sq((f_hi if f_hi < f1 else f1) / k),
+            sq((f_hi if f_hi < f2 else f2) / k), sq((f_hi if f_hi < f3 else f3) / k)], flag
 
 
 @dataclass
@@ -343,6 +358,8 @@ class ControllerUnit:
         self._prev: list[float] | None = None
         self._chain_t = [0.0] * 7
         self._chain_p = [0.0] * 7
+        self._alloc_model: Model | None = None  # allocate's constants, of this model
+        self._alloc: tuple[float, ...] = ()
 
     @property
     def armed(self) -> bool:
@@ -383,32 +400,41 @@ class ControllerUnit:
         self.inputs[_MODE[axis]] = 1.0 if mode == "manual" else 0.0
 
     def do_step(self, k: int, t: float, h: float) -> None:
+        inputs = self.inputs
         (x, y, z, psi, theta, phi, x_r, y_r, z_r, psi_r, vx_r, vy_r, vz_r, armed,
-         m_thr, m_yaw, m_pitch, m_roll, u_man, yaw_man, pitch_man, roll_man) = self.inputs
+         m_thr, m_yaw, m_pitch, m_roll, u_man, yaw_man, pitch_man, roll_man) = inputs
         T = self.T
-        prev = self._prev if self._prev is not None else self.inputs
+        prev = self._prev
+        if prev is None:
+            prev = inputs
         # (67): backward differences of the sampled pose; the first sample has none
         xd, yd, zd = (x - prev[0]) / T, (y - prev[1]) / T, (z - prev[2]) / T
         psid, thetad, phid = (psi - prev[3]) / T, (theta - prev[4]) / T, (phi - prev[5]) / T
-        self._prev = self.inputs[:6]
+        self._prev = inputs[:6]
 
-        g, gains, model = self.model.g, self.gains, self.model
+        gains, model = self.gains, self.model
+        g = model.g
+        sin, cos = math.sin, math.cos
+        tr = sth, cth, sph, cph = sin(theta), cos(theta), sin(phi), cos(phi)
 
         # altitude (24)-(25) and yaw (26), on the error coordinates
         r1 = -gains.a_z1 * (zd - vz_r) - gains.a_z2 * (z - z_r)
-        tilt = max(math.cos(theta) * math.cos(phi), self.min_tilt_cos)  # guard of (24)
+        tilt = cth * cph
+        if self.min_tilt_cos > tilt:  # the guard of (24): max(cos theta cos phi, min)
+            tilt = self.min_tilt_cos
         u = (r1 + model.m * g) / tilt
         tau_psi = -gains.a_psi1 * psid - gains.a_psi2 * wrap_angle(psi - psi_r)
 
         # horizontal errors in the yaw frame; then pitch (66) and roll (61)
-        c, s = math.cos(psi), math.sin(psi)
+        c, s = cos(psi), sin(psi)
         ex, ey = x - x_r, y - y_r
         evx, evy = xd - vx_r, yd - vy_r
         ex, ey = c * ex + s * ey, -s * ex + c * ey
         evx, evy = c * evx + s * evy, -s * evx + c * evy
-        tau_theta = nested_saturation(theta, thetad, ex, evx, g, gains.M_theta, -1.0,
-                                      self._chain_t)
-        tau_phi = nested_saturation(phi, phid, ey, evy, g, gains.M_phi, 1.0, self._chain_p)
+        ct, cp = self._chain_t, self._chain_p
+        Mt, Mp = gains.M_theta, gains.M_phi
+        tau_theta = nested_saturation(theta, thetad, ex, evx, g, Mt, -1.0, ct)
+        tau_phi = nested_saturation(phi, phid, ey, evy, g, Mp, 1.0, cp)
 
         # section 4.1: any input may be manual
         if m_thr >= 0.5:
@@ -421,23 +447,27 @@ class ControllerUnit:
             tau_phi = roll_man
 
         # (15): tau = C(eta, eta_dot) eta_dot + J(eta) tau~, then to the body axes, (7)
-        tr = (math.sin(theta), math.cos(theta), math.sin(phi), math.cos(phi))
         tau = input_change(tr, (psid, thetad, phid), (tau_psi, tau_theta, tau_phi), model)
-        w, limited = allocate(u, _body_moments(tr, tau), model)
+        if self._alloc_model is not model:
+            self._alloc_model, self._alloc = model, allocation_constants(model)
+        w, limited = allocate(u, _body_moments(tr, tau), model, self._alloc)
+        if not armed >= 0.5:
+            w = (0.0, 0.0, 0.0, 0.0)
 
-        o = self.outputs
-        o[0:4] = w if armed >= 0.5 else (0.0, 0.0, 0.0, 0.0)
-        o[4:8] = (u, tau_psi, tau_theta, tau_phi)
-        o[8:14] = (xd, yd, zd, psid, thetad, phid)
-        ct, cp = self._chain_t, self._chain_p
-        o[14:17] = ct[0:3]
-        o[17:20] = cp[0:3]
-        Mt, Mp = gains.M_theta, gains.M_phi
-        o[20:24] = (float(abs(ct[3]) > Mt[0]), float(abs(ct[4]) > Mt[1]),
-                    float(abs(ct[5]) > Mt[2]), float(abs(ct[6]) > Mt[3]))
-        o[24:28] = (float(abs(cp[3]) > Mp[0]), float(abs(cp[4]) > Mp[1]),
-                    float(abs(cp[5]) > Mp[2]), float(abs(cp[6]) > Mp[3]))
-        o[28] = float(limited)
+        # the outputs: which saturation levels are active, |s_i| > M_i, as s_i > M_i or
+        # s_i < -M_i (the same test without a call)
+        s1, s2, s3, s4 = ct[3], ct[4], ct[5], ct[6]
+        q1, q2, q3, q4 = cp[3], cp[4], cp[5], cp[6]
+        M1, M2, M3, M4 = Mt
+        P1, P2, P3, P4 = Mp
+        self.outputs[:] = (
+            *w, u, tau_psi, tau_theta, tau_phi, xd, yd, zd, psid, thetad, phid,
+            ct[0], ct[1], ct[2], cp[0], cp[1], cp[2],
+            1.0 if s1 > M1 or s1 < -M1 else 0.0, 1.0 if s2 > M2 or s2 < -M2 else 0.0,
+            1.0 if s3 > M3 or s3 < -M3 else 0.0, 1.0 if s4 > M4 or s4 < -M4 else 0.0,
+            1.0 if q1 > P1 or q1 < -P1 else 0.0, 1.0 if q2 > P2 or q2 < -P2 else 0.0,
+            1.0 if q3 > P3 or q3 < -P3 else 0.0, 1.0 if q4 > P4 or q4 < -P4 else 0.0,
+            float(limited))
 
     def terminate(self) -> None:
         pass
