@@ -213,6 +213,7 @@ def breakdown(scenario: Scenario, n: int,
     isfinite = math.isfinite
     for u in units:
         u.setup(master.t0)
+    master._plan()
     if recorder:
         recorder.on_start(master)
     gc.disable()

@@ -171,10 +171,22 @@ class Master:
         self.stepped = [u for u in self.units if not getattr(u, "feedthrough", False)]
         self._incoming = incoming
         self._copies = {name: _slices(c) for name, c in incoming.items()}
-        # what _exchange walks each point: each feedthrough unit with its copies, in
-        # order; then the copies into every stepped unit, in the units' order
-        self._ft_plan = [(u, self._copies[u.name]) for u in order]
-        self._stepped_copies = [c for u in self.stepped for c in self._copies[u.name]]
+        self._plan()
+
+    def _plan(self) -> None:
+        """What _exchange walks each point: each feedthrough unit's evaluate with its
+        copies, in order; then the copies into every stepped unit, in the units' order.
+        A copy is (source list, s0, s1, destination list, d0, d1), on the lists that the
+        units hold now (``run`` makes the plan again after the set-up); a copy of a whole
+        source list takes the list itself (no slice of it is made)."""
+
+        def lists(copies):
+            return [(su.outputs, s0, s1, du.inputs, d0, d1, s0 == 0 and s1 == len(su.outputs))
+                    for su, s0, s1, du, d0, d1 in copies]
+
+        self._ft_plan = [(u.evaluate, lists(self._copies[u.name]))
+                         for u in self.feedthrough_order]
+        self._stepped_copies = lists([c for u in self.stepped for c in self._copies[u.name]])
 
     def _transfer(self, unit) -> None:
         for su, s0, s1, du, d0, d1 in self._copies[unit.name]:
@@ -211,12 +223,12 @@ class Master:
                 break
             cmd(self)
         # _transfer(u) written out: the feedthrough units in order, then the stepped ones
-        for u, copies in self._ft_plan:
-            for su, s0, s1, du, d0, d1 in copies:
-                du.inputs[d0:d1] = su.outputs[s0:s1]
-            u.evaluate(k, t)
-        for su, s0, s1, du, d0, d1 in self._stepped_copies:
-            du.inputs[d0:d1] = su.outputs[s0:s1]
+        for evaluate, copies in self._ft_plan:
+            for src, s0, s1, dst, d0, d1, whole in copies:
+                dst[d0:d1] = src if whole else src[s0:s1]
+            evaluate(k, t)
+        for src, s0, s1, dst, d0, d1, whole in self._stepped_copies:
+            dst[d0:d1] = src if whole else src[s0:s1]
 
     def run(self, n_steps: int | None = None, *,
             script: Callable[[Master, int], None] | None = None) -> RunResult:
@@ -238,6 +250,8 @@ class Master:
             for u in self.units:
                 u.setup(self.t0)
                 started.append(u)
+            self._plan()  # on the lists that the units hold after their set-up
+            exchange = self._exchange
             for obs in self.observers:
                 obs.on_start(self)
             pace0 = time.perf_counter()  # pacing starts at point 0, after the set-up
