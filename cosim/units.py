@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 from quadcosim.fmu.plant import Plant, PlantError, resolve
 
+from .reference import Hold
+
 POSE = ("x", "y", "z", "psi", "theta", "phi")
 
 
@@ -127,12 +129,18 @@ class ReferenceUnit:
     def __post_init__(self):
         self.inputs = []
         self.outputs = [0.0] * 7
+        self._held = None  # a Hold whose (constant) values the outputs hold
 
     def setup(self, t0: float) -> None:
-        self.outputs[:] = self.reference(t0)
+        self._held = None
+        self.evaluate(0, t0)
 
     def evaluate(self, k: int, t: float) -> None:
-        self.outputs[:] = self.reference(t)
+        ref = self.reference
+        if ref is self._held:  # a setpoint (frozen) already written: nothing changes
+            return
+        self.outputs[:] = ref(t)
+        self._held = ref if type(ref) is Hold else None
 
     def terminate(self) -> None:
         pass
