@@ -39,6 +39,7 @@ import importlib.util
 import math
 import os
 import platform
+import resource
 import statistics
 import sys
 import tempfile
@@ -110,9 +111,18 @@ def _recorder(out_dir: Path) -> Recorder:
     return Recorder(out_dir / "results.csv", flush_every=50, background=True)
 
 
-def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None) -> float:
+def _cpu() -> tuple[float, float]:
+    """(CPU seconds of this process, of its finished children: the CSV helper)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
+                     cpu: list | None = None) -> float:
     """Wall time [s] of Master.run(n) on a fresh system (setup included); with out_dir,
-    with the recorder writing results.csv there, up to the file's last line."""
+    with the recorder writing results.csv there, up to the file's last line. ``cpu``,
+    if given, receives the CPU seconds of the run: this process's, and the helper's."""
     T = scenario.simulation.T
     units, connections = scenario.build()
     master = Master(units, connections, step=T,
@@ -120,13 +130,24 @@ def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None) ->
     script = scenario.script_runner(T)
     gc.disable()
     try:
+        c0 = _cpu()
         t0 = time.perf_counter()
         result = master.run(n, script=script)
         wall = time.perf_counter() - t0
+        c1 = _cpu()
     finally:
         gc.enable()
+    if cpu is not None:
+        cpu.append((c1[0] - c0[0], c1[1] - c0[1]))
     _check(result, master, f"closed loop, {n} steps")
     return wall if out_dir else result.wall_time
+
+
+def bare_cpu(fmu: str, cmds) -> float:
+    """CPU seconds of fmu_step.fmpy_loop over cmds (its set-up included)."""
+    c0 = _cpu()[0]
+    fmu_step.fmpy_loop(fmu, cmds, io=True)
+    return _cpu()[0] - c0
 
 
 # ---- 3. setup ------------------------------------------------------------------------------
@@ -290,21 +311,27 @@ def main(argv: list[str] | None = None) -> int:
         raise RuntimeError(f"solver_step: closed loop {solver_step!r}, bare loop "
                            f"{fmu_step.PARAMS['solver_step']!r}")
     cmds = fmu_step.commands(args.steps)
+    cmds2 = fmu_step.commands(2 * args.steps)
     n = args.steps
 
     r: dict[str, list] = {key: [] for key in
                           ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "w2n_rec", "wn_rec",
-                           "bare", "setup",
+                           "bare", "setup", "cpu2n", "cpun", "cpu2n_rec", "cpun_rec",
+                           "bare_cpu2n", "bare_cpun",
                            "parts", "parts_rec")}
     with tempfile.TemporaryDirectory(prefix="bench_closed_loop-") as tmp:
         tmp = Path(tmp)
         for i in range(args.repeat):  # interleaved, so that drifts in clock speed are shared
             r["setup"].append(setup_costs(args.scenario, args.stop_time))
             r["bare"].append(fmu_step.fmpy_loop(fmu, cmds, io=True))
-            r["w2n"].append(closed_loop_wall(scenario, 2 * n))
-            r["wn"].append(closed_loop_wall(scenario, n))
-            r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}"))
-            r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}"))
+            r["bare_cpu2n"].append(bare_cpu(fmu, cmds2))
+            r["bare_cpun"].append(bare_cpu(fmu, cmds))
+            r["w2n"].append(closed_loop_wall(scenario, 2 * n, cpu=r["cpu2n"]))
+            r["wn"].append(closed_loop_wall(scenario, n, cpu=r["cpun"]))
+            r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}",
+                                                 cpu=r["cpu2n_rec"]))
+            r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}",
+                                                cpu=r["cpun_rec"]))
             parts, info = breakdown(scenario, n, None)
             r["parts"].append(parts)
             r["parts_rec"].append(breakdown(scenario, n, tmp / f"breakdown-{i}")[0])
@@ -364,6 +391,39 @@ def main(argv: list[str] | None = None) -> int:
     verdict = "PASS" if rm / bm <= 1.3 else "FAIL"
     print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
           f"(of the medians): {verdict}")
+
+    # 2b: CPU time, which other load on the machine disturbs far less than wall time
+    print()
+    head = f"{'2b. CPU time of one communication step, marginal':<62} {'best us':>9} " \
+           f"{'median us':>9}"
+    print(head)
+    print("-" * len(head))
+
+    def marginal(two, one):
+        return (min(two) - min(one)) / n, (statistics.median(two) - statistics.median(one)) / n
+
+    cpu = {
+        "loop": marginal([c[0] for c in r["cpu2n"]], [c[0] for c in r["cpun"]]),
+        "rec": marginal([c[0] for c in r["cpu2n_rec"]], [c[0] for c in r["cpun_rec"]]),
+        "helper": marginal([c[1] for c in r["cpu2n_rec"]], [c[1] for c in r["cpun_rec"]]),
+        "both": marginal([sum(c) for c in r["cpu2n_rec"]], [sum(c) for c in r["cpun_rec"]]),
+        "bare": marginal(r["bare_cpu2n"], r["bare_cpun"]),
+    }
+    for key, what in (("loop", "closed loop"),
+                      ("rec", "  with the recorder: this process"),
+                      ("helper", "  with the recorder: the CSV helper process"),
+                      ("both", "  with the recorder: both processes"),
+                      ("bare", "bare fmpy loop")):
+        print(f"{what:<62} {cpu[key][0] * 1e6:>9.2f} {cpu[key][1] * 1e6:>9.2f}")
+    print("-" * len(head))
+    for key, what in (("loop", "ratio closed / bare"),
+                      ("rec", "ratio closed with the recorder, this process / bare"),
+                      ("both", "ratio closed with the recorder, both processes / bare")):
+        print(f"{what + ' (of the bests, medians)':<62} {cpu[key][0] / cpu['bare'][0]:>9.2f} "
+              f"{cpu[key][1] / cpu['bare'][1]:>9.2f}")
+    print("(this process's figure is the wall time's when the helper has a processor of its "
+          "own;\n"
+          " both processes' when the machine has none to spare)")
 
     # 3
     print()

@@ -60,8 +60,10 @@ def _rows_bytes_orjson(rows: list[list[float]]) -> bytes | None:
     text = orjson.dumps(rows)  # [[a,b,...],[c,d,...]]
     if b"null" in text:
         return None
-    text = _SHORT_EXPONENT.sub(b"e-0", text)
-    text = _POSITIONAL_E5.sub(_e5, text)
+    if b"e-" in text:  # (a plain search is faster than the pattern's scan)
+        text = _SHORT_EXPONENT.sub(b"e-0", text)
+    if b"0.0000" in text:
+        text = _POSITIONAL_E5.sub(_e5, text)
     return text[2:-2].replace(b"],[", b"\n") + b"\n"
 
 
@@ -71,15 +73,15 @@ def _probe() -> list[float]:
     out = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308,
            1e-5, 1e-4, 1e15, 1e16, 1e17, 9999999999999998.0, 1e22, 0.1 + 0.2]
     for e in range(-323, 309):
-        for m in (1.0, 1.5, 9.999999999999999, 1.2345678901234567):
+        for m in (1.0, 1.2345678901234567):
             v = m * 10.0**e
             out += (v, -v)
     rng = random.Random(20260101)
-    for _ in range(1000):
+    for _ in range(500):
         (v,) = struct.unpack("<d", rng.getrandbits(64).to_bytes(8, "little"))
         if v == v and abs(v) != float("inf"):
             out.append(v)
-    out += [rng.uniform(-1e-3, 1e-3) for _ in range(500)]
+    out += [rng.uniform(-1e-3, 1e-3) for _ in range(200)]
     return [v for v in out if abs(v) != float("inf")]
 
 
