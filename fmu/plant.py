@@ -194,26 +194,40 @@ class Plant:
         the same three FMI calls as ``io``'s setter, :meth:`step_to` and ``io``'s getter
         (fmi2SetReal, fmi2DoStep, fmi2GetReal), made straight on the FMU's loaded
         functions over prebuilt arrays: fmpy's wrappers cost a third of a step's time
-        around the FMU. A status above fmi2Warning raises PlantError with the FMU's
-        messages, as every call of this class does."""
+        around the FMU. The functions are fresh pointers to the same symbols without
+        ctypes argument types, called with arguments already of the C types (the
+        component, the arrays, their lengths as size_t, the times as doubles), which
+        spares ctypes a conversion of every argument of every call. A status above
+        fmi2Warning raises PlantError with the FMU's messages, as every call of this class
+        does."""
+        import ctypes
+
         from fmpy.fmi2 import fmi2Real, fmi2ValueReference
 
         ns, ng = len(set_vrs), len(get_vrs)
         s_vr, s_val = (fmi2ValueReference * ns)(*set_vrs), (fmi2Real * ns)()
         g_vr, g_val = (fmi2ValueReference * ng)(*get_vrs), (fmi2Real * ng)()
-        dll, c = self._slave.dll, self._slave.component
-        set_real, do_step, get_real = dll.fmi2SetReal, dll.fmi2DoStep, dll.fmi2GetReal
+        dll = self._slave.dll
+
+        def raw(name):  # the symbol again, its arguments passed as given (restype int)
+            return dll._FuncPtr((name, dll))
+
+        set_real, do_step, get_real = raw("fmi2SetReal"), raw("fmi2DoStep"), raw("fmi2GetReal")
+        c = ctypes.c_void_p(self._slave.component)
+        c_ns, c_ng = ctypes.c_size_t(ns), ctypes.c_size_t(ng)
+        c_t, c_h, c_true = ctypes.c_double(), ctypes.c_double(), ctypes.c_int(1)
         messages = self.messages
 
         def exchange(values, t_next):
             n = len(messages)
             s_val[:] = values
-            if set_real(c, s_vr, ns, s_val) > 1:
+            if set_real(c, s_vr, c_ns, s_val) > 1:
                 raise PlantError("fmi2SetReal", messages[n:])
-            if do_step(c, self.time, t_next - self.time, 1) > 1:
+            c_t.value, c_h.value = self.time, t_next - self.time
+            if do_step(c, c_t, c_h, c_true) > 1:
                 raise PlantError("fmi2DoStep", messages[n:])
             self.time = t_next
-            if get_real(c, g_vr, ng, g_val) > 1:
+            if get_real(c, g_vr, c_ng, g_val) > 1:
                 raise PlantError("fmi2GetReal", messages[n:])
             return g_val[:]
 
