@@ -83,7 +83,8 @@ class Recorder(Observer):
         self.background = background
         self._file = None
         self._writer: subprocess.Popen | None = None
-        self._units: list = []  # the recorded output (or input) lists, in first-use order
+        self._whole: list[list[float]] = []  # the lists gathered whole at each point
+        self._parts: list[tuple] = []  # (list, lo, hi): the spans gathered of the others
         self._flat: list[float] = []  # rows gathered: t, unit 0's list, unit 1's list, ...
         self._width = 1  # floats per gathered row
         self._perm = np.zeros(1, dtype=np.intp)  # column j of a block: a gathered row's item
@@ -91,7 +92,7 @@ class Recorder(Observer):
         self._lists: dict[str, list[float]] | None = None
 
     def on_start(self, master: Master) -> None:
-        units, perm = [], [0]
+        units, picks = [], []  # the recorded lists; (list position, index) per column
         for ref in self.columns.values():
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
@@ -101,11 +102,28 @@ class Recorder(Observer):
                 values, i = unit.inputs, unit.INPUTS.index(var)
             if not any(v is values for v in units):
                 units.append(values)
-            pos = next(n for n, v in enumerate(units) if v is values)
-            perm.append(1 + sum(len(v) for v in units[:pos]) + i)
-        self._units = units
-        self._width = 1 + sum(len(v) for v in units)
-        self._perm = np.array(perm, dtype=np.intp)
+            picks.append((next(n for n, v in enumerate(units) if v is values), i))
+        # a list is gathered whole, or (where less than half of it is recorded, as the
+        # reference among the controller's inputs) the span of its recorded items
+        spans = []
+        for n, values in enumerate(units):
+            used = [i for u, i in picks if u == n]
+            lo, hi = min(used), max(used) + 1
+            spans.append((0, len(values)) if 2 * (hi - lo) > len(values) else (lo, hi))
+        self._whole = [v for v, (lo, hi) in zip(units, spans, strict=True)
+                       if (lo, hi) == (0, len(v))]
+        self._parts = [(v, lo, hi) for v, (lo, hi) in zip(units, spans, strict=True)
+                       if (lo, hi) != (0, len(v))]
+        # the gathered row: t, the whole lists in order, then the spans in order
+        order = [n for n, v in enumerate(units) if any(v is w for w in self._whole)] + \
+                [n for n, v in enumerate(units) if not any(v is w for w in self._whole)]
+        offset, at = {}, 1
+        for n in order:
+            offset[n] = at
+            at += spans[n][1] - spans[n][0]
+        self._width = at
+        self._perm = np.array([0] + [offset[u] + i - spans[u][0] for u, i in picks],
+                              dtype=np.intp)
         self._flat, self._blocks, self._lists = [], [], None
         self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
         self._limit = self._every * self._width
@@ -132,8 +150,10 @@ class Recorder(Observer):
     def on_step(self, master: Master, k: int, t: float) -> None:
         flat = self._flat
         flat.append(t)
-        for values in self._units:  # the units' lists, copied
+        for values in self._whole:  # the units' lists, copied
             flat += values
+        for values, lo, hi in self._parts:
+            flat += values[lo:hi]
         if len(flat) >= self._limit:
             self._flush()
 
