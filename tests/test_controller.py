@@ -206,3 +206,23 @@ def test_saturation_levels_are_numbered_as_the_Ms_1_to_4():
     out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
     assert [out[f"sat{i}_phi"] for i in range(1, 5)] == [0.0, 0.0, 0.0, 1.0]
     assert out["tau_phi"] == pytest.approx(-0.1)  # -sigma1(sigma2(sigma3(0.1)))
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_saturation_flags_on_both_sides_of_both_axes(side):
+    """|s_i| > M_i flags level i whichever the sign: 0.5 g metres away along x (pitch,
+    (66): nu3 = -x/g) and along y (roll, (61): nu3 = y/g), on either side, saturates
+    level 4 alone, with tau~ = -/+ M4 as sigma4 gives it."""
+    Ms = (2.0, 1.0, 0.2, 0.1)
+    ctl = C.ControllerUnit(C.Gains(1.0, 1.0, 1.0, 1.0, Ms, Ms), C.Model(g=G), T=1 / 14)
+    ctl.setup(0.0)
+    d = side * 0.5 * G
+    ctl.inputs[:13] = [d, d, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+    ctl.do_step(0, 0.0, 1 / 14)
+    out = dict(zip(ctl.OUTPUTS, ctl.outputs, strict=True))
+    for axis in ("theta", "phi"):
+        assert [out[f"sat{i}_{axis}"] for i in range(1, 5)] == [0.0, 0.0, 0.0, 1.0], axis
+    assert out["nu3_phi"] == pytest.approx(side * 0.5)
+    assert out["nu3_theta"] == pytest.approx(-side * 0.5)
+    assert out["tau_phi"] == pytest.approx(-side * 0.1)
+    assert out["tau_theta"] == pytest.approx(side * 0.1)
