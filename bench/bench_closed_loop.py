@@ -21,6 +21,10 @@ Measured, each repeat interleaved with the others, best and median over the repe
    medians). Garbage collection is off during these runs, as in bench_fmu_step.py. The
    machine's other load shows most in the difference of two runs: compare the best and
    the median, and the breakdown's sum (section 4).
+2b. the same marginals in CPU time (getrusage: this process, and the CSV helper process
+   once it has ended), which other load on a shared machine disturbs far less than wall
+   time: this process's figure is what the wall time is when the helper has a processor
+   of its own, both processes' what it tends to when the machine has none to spare.
 3. the one-off setup: ``PlantUnit.setup`` (FMU instantiation and initialization, as a run
    does it), two of its parts, and the scenario's load + build.
 4. where a closed-loop step goes: a copy of ``Master.run``'s loop with
