@@ -9,17 +9,22 @@ Measured, each repeat interleaved with the others, best and median over the repe
    recorder writing results.csv to a temporary folder (no figures, no progress bar). Both
    include the one-off setup (the master's wall time starts before the units' setup);
    garbage collection is left on, as in a real run.
-2. microseconds per communication step (T = 1/14 s, 100 RK4 sub-steps) of the closed loop
-   as a marginal cost: (wall time of a 2N-step run - wall time of an N-step run) / N, so
-   that the setup does not count (best: from the best run of each length; median: from
-   the medians); and of the bare fmpy loop of bench_fmu_step.py (set 4 inputs, doStep,
-   get 12 outputs through :class:`quadcosim.fmu.plant.Plant`, after warm-up); and the
-   closed loop again with the recorder writing results.csv as ``run_scenario`` sets it
-   up, timed up to the file's last line. Target: a closed-loop step with the recorder at
-   most 1.3 x the bare loop's (verdict on the ratio of the medians). Garbage collection
-   is off during these runs, as in bench_fmu_step.py. The machine's other load shows
-   most in the difference of two runs: compare the best and the median, and the
-   breakdown's sum (section 4).
+2. microseconds per communication step (T = 1/14 s; the FMU's default RK4 sub-steps per
+   T, or --substeps, the same in both loops: the bench checks the plant's solver_step)
+   of the closed loop as a marginal cost: (wall time of a 2N-step run - wall time of an
+   N-step run) / N, so that the setup does not count (best: from the best run of each
+   length; median: from the medians); and of the bare fmpy loop of bench_fmu_step.py
+   (set 4 inputs, doStep, get 12 outputs through :class:`quadcosim.fmu.plant.Plant`,
+   after warm-up); and the closed loop again with the recorder writing results.csv as
+   ``run_scenario`` sets it up, timed up to the file's last line. Target: a closed-loop
+   step with the recorder at most 1.3 x the bare loop's (verdict on the ratio of the
+   medians). Garbage collection is off during these runs, as in bench_fmu_step.py. The
+   machine's other load shows most in the difference of two runs: compare the best and
+   the median, and the breakdown's sum (section 4).
+2b. the same marginals in CPU time (getrusage: this process, and the CSV helper process
+   once it has ended), which other load on a shared machine disturbs far less than wall
+   time: this process's figure is what the wall time is when the helper has a processor
+   of its own, both processes' what it tends to when the machine has none to spare.
 3. the one-off setup: ``PlantUnit.setup`` (FMU instantiation and initialization, as a run
    does it), two of its parts, and the scenario's load + build.
 4. where a closed-loop step goes: a copy of ``Master.run``'s loop with
@@ -27,6 +32,7 @@ Measured, each repeat interleaved with the others, best and median over the repe
    lift-off.
 
     python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
+                                      [--substeps S]
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import importlib.util
 import math
 import os
 import platform
+import resource
 import statistics
 import sys
 import tempfile
@@ -49,6 +56,7 @@ from quadcosim.cosim.scenario import Scenario, load
 from quadcosim.cosim.units import check_finite
 from quadcosim.fmu import build_fmu
 from quadcosim.fmu.plant import unpacked
+from quadcosim.fmu.variables import SUBSTEPS_PER_T, T_PAPER
 
 HERE = Path(__file__).resolve().parent
 SCENARIO = HERE.parent / "scenarios" / "hover.toml"
@@ -107,9 +115,18 @@ def _recorder(out_dir: Path) -> Recorder:
     return Recorder(out_dir / "results.csv", flush_every=50, background=True)
 
 
-def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None) -> float:
+def _cpu() -> tuple[float, float]:
+    """(CPU seconds of this process, of its finished children: the CSV helper)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
+
+
+def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
+                     cpu: list | None = None) -> float:
     """Wall time [s] of Master.run(n) on a fresh system (setup included); with out_dir,
-    with the recorder writing results.csv there, up to the file's last line."""
+    with the recorder writing results.csv there, up to the file's last line. ``cpu``,
+    if given, receives the CPU seconds of the run: this process's, and the helper's."""
     T = scenario.simulation.T
     units, connections = scenario.build()
     master = Master(units, connections, step=T,
@@ -117,13 +134,24 @@ def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None) ->
     script = scenario.script_runner(T)
     gc.disable()
     try:
+        c0 = _cpu()
         t0 = time.perf_counter()
         result = master.run(n, script=script)
         wall = time.perf_counter() - t0
+        c1 = _cpu()
     finally:
         gc.enable()
+    if cpu is not None:
+        cpu.append((c1[0] - c0[0], c1[1] - c0[1]))
     _check(result, master, f"closed loop, {n} steps")
     return wall if out_dir else result.wall_time
+
+
+def bare_cpu(fmu: str, cmds) -> float:
+    """CPU seconds of fmu_step.fmpy_loop over cmds (its set-up included)."""
+    c0 = _cpu()[0]
+    fmu_step.fmpy_loop(fmu, cmds, io=True)
+    return _cpu()[0] - c0
 
 
 # ---- 3. setup ------------------------------------------------------------------------------
@@ -210,6 +238,7 @@ def breakdown(scenario: Scenario, n: int,
     isfinite = math.isfinite
     for u in units:
         u.setup(master.t0)
+    master._plan()
     if recorder:
         recorder.on_start(master)
     gc.disable()
@@ -269,28 +298,44 @@ def main(argv: list[str] | None = None) -> int:
                          "the breakdown time N steps (default 10000)")
     ap.add_argument("--scenario", type=Path, default=SCENARIO,
                     help="scenario file (default scenarios/hover.toml)")
+    ap.add_argument("--substeps", type=int, default=SUBSTEPS_PER_T,
+                    help="RK4 sub-steps per T of the plant, in both loops (default: the "
+                         f"FMU's, {SUBSTEPS_PER_T})")
     args = ap.parse_args(argv)
-    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0:
-        ap.error("--steps, --repeat and --stop-time must be positive")
+    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0 or args.substeps < 1:
+        ap.error("--steps, --repeat, --stop-time and --substeps must be positive")
 
     fmu = str(build_fmu())
-    scenario = load(args.scenario, stop_time=args.stop_time)
+    scenario = load(args.scenario, [f"plant.substeps={args.substeps}"],
+                    stop_time=args.stop_time)
+    # the same RK4 step in both loops: the bare loop's solver_step is the scenario's
+    solver_step = scenario.build()[0][0].params["solver_step"]
+    fmu_step.PARAMS = {**fmu_step.PARAMS, "solver_step": T_PAPER / args.substeps}
+    if solver_step != fmu_step.PARAMS["solver_step"]:
+        raise RuntimeError(f"solver_step: closed loop {solver_step!r}, bare loop "
+                           f"{fmu_step.PARAMS['solver_step']!r}")
     cmds = fmu_step.commands(args.steps)
+    cmds2 = fmu_step.commands(2 * args.steps)
     n = args.steps
 
     r: dict[str, list] = {key: [] for key in
                           ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "w2n_rec", "wn_rec",
-                           "bare", "setup",
+                           "bare", "setup", "cpu2n", "cpun", "cpu2n_rec", "cpun_rec",
+                           "bare_cpu2n", "bare_cpun",
                            "parts", "parts_rec")}
     with tempfile.TemporaryDirectory(prefix="bench_closed_loop-") as tmp:
         tmp = Path(tmp)
         for i in range(args.repeat):  # interleaved, so that drifts in clock speed are shared
             r["setup"].append(setup_costs(args.scenario, args.stop_time))
             r["bare"].append(fmu_step.fmpy_loop(fmu, cmds, io=True))
-            r["w2n"].append(closed_loop_wall(scenario, 2 * n))
-            r["wn"].append(closed_loop_wall(scenario, n))
-            r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}"))
-            r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}"))
+            r["bare_cpu2n"].append(bare_cpu(fmu, cmds2))
+            r["bare_cpun"].append(bare_cpu(fmu, cmds))
+            r["w2n"].append(closed_loop_wall(scenario, 2 * n, cpu=r["cpu2n"]))
+            r["wn"].append(closed_loop_wall(scenario, n, cpu=r["cpun"]))
+            r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}",
+                                                 cpu=r["cpu2n_rec"]))
+            r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}",
+                                                cpu=r["cpun_rec"]))
             parts, info = breakdown(scenario, n, None)
             r["parts"].append(parts)
             r["parts_rec"].append(breakdown(scenario, n, tmp / f"breakdown-{i}")[0])
@@ -301,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
     timer_ns = timer_overhead_ns()
 
     print(f"Closed loop of {args.scenario.name} against the bare Quadrotor FMU loop, fmpy, "
-          f"T = 1/14 s, 100 RK4 sub-steps per step")
+          f"T = 1/14 s, {args.substeps} RK4 sub-steps per step in both (solver_step "
+          f"{solver_step:.6g} s)")
     print(f"{args.repeat} repeats, interleaved; N = {n} steps; FMU {fmu}")
     print(f"Python {platform.python_version()}, fmpy {fmu_step._version('fmpy')}, "
           f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}")
@@ -350,6 +396,39 @@ def main(argv: list[str] | None = None) -> int:
     print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
           f"(of the medians): {verdict}")
 
+    # 2b: CPU time, which other load on the machine disturbs far less than wall time
+    print()
+    head = f"{'2b. CPU time of one communication step, marginal':<62} {'best us':>9} " \
+           f"{'median us':>9}"
+    print(head)
+    print("-" * len(head))
+
+    def marginal(two, one):
+        return (min(two) - min(one)) / n, (statistics.median(two) - statistics.median(one)) / n
+
+    cpu = {
+        "loop": marginal([c[0] for c in r["cpu2n"]], [c[0] for c in r["cpun"]]),
+        "rec": marginal([c[0] for c in r["cpu2n_rec"]], [c[0] for c in r["cpun_rec"]]),
+        "helper": marginal([c[1] for c in r["cpu2n_rec"]], [c[1] for c in r["cpun_rec"]]),
+        "both": marginal([sum(c) for c in r["cpu2n_rec"]], [sum(c) for c in r["cpun_rec"]]),
+        "bare": marginal(r["bare_cpu2n"], r["bare_cpun"]),
+    }
+    for key, what in (("loop", "closed loop"),
+                      ("rec", "  with the recorder: this process"),
+                      ("helper", "  with the recorder: the CSV helper process"),
+                      ("both", "  with the recorder: both processes"),
+                      ("bare", "bare fmpy loop")):
+        print(f"{what:<62} {cpu[key][0] * 1e6:>9.2f} {cpu[key][1] * 1e6:>9.2f}")
+    print("-" * len(head))
+    for key, what in (("loop", "ratio closed / bare"),
+                      ("rec", "ratio closed with the recorder, this process / bare"),
+                      ("both", "ratio closed with the recorder, both processes / bare")):
+        print(f"{what + ' (of the bests, medians)':<62} {cpu[key][0] / cpu['bare'][0]:>9.2f} "
+              f"{cpu[key][1] / cpu['bare'][1]:>9.2f}")
+    print("(this process's figure is the wall time's when the helper has a processor of its "
+          "own;\n"
+          " both processes' when the machine has none to spare)")
+
     # 3
     print()
     head = f"{'3. one-off setup':<62} {'best ms':>9} {'median ms':>9}"
@@ -389,6 +468,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'  timer overhead in the sum: 6 perf_counter_ns intervals, estimated':<62} "
           f"{6 * timer_ns / 1e3:>9.2f}")
     print(f"{'  uninstrumented marginal (section 2)':<62} {cb * 1e6:>9.2f} {cm * 1e6:>9.2f}")
+    print(f"{'  ratio of that marginal to PlantUnit.do_step (the FMU calls)':<62} "
+          f"{cb * 1e9 / min(p['plant'] for p in r['parts']):>9.2f} "
+          f"{cm * 1e9 / med['plant']:>9.2f}")
     print()
     print("The same loop with the recorder writing results.csv (as run_scenario does):")
     rb, rm = _bm([p["recorder"] for p in r["parts_rec"]])
