@@ -143,6 +143,17 @@ _SAT_STRIPE = 0.045  # height of a stripe (axes fraction)
 _SAT_COLORS = ("#b2182b", "#ef8a62", "#67a9cf", "#2166ac")
 
 
+def preload() -> None:
+    """Import what drawing needs and load the text font (a process that draws later does
+    this while it waits for its data)."""
+    from matplotlib import font_manager
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
+    from matplotlib.ticker import MaxNLocator  # noqa: F401
+
+    font_manager.get_font(font_manager.findfont(font_manager.FontProperties()))
+
+
 def _agg_figure(size: tuple[float, float]) -> Figure:
     """A figure on its own Agg canvas (no pyplot state, no layout engine)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -153,18 +164,58 @@ def _agg_figure(size: tuple[float, float]) -> Figure:
     return fig
 
 
+#: the grid lines (both axes, every panel)
+_GRID = {"linewidth": 0.5, "alpha": 0.4}
+
+
 def _new_figure(size: tuple[float, float], nrows: int, layout: Mapping[str, float]):
-    from matplotlib.ticker import MaxNLocator
+    """Stacked panels sharing the time axis. Only the bottom panel's time axis has ticks
+    (a tick is five artists, and a figure's ticks were most of its drawing): the panels
+    above it get the same time grid and tick marks as one line each, in :func:`_finish`."""
+    from matplotlib.axis import Ticker
+    from matplotlib.ticker import MaxNLocator, NullFormatter, NullLocator
 
     fig = _agg_figure(size)
     axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=layout)[:, 0]
     for ax in axes:
-        ax.grid(True, linewidth=0.5, alpha=0.4)
+        ax.grid(True, **_GRID)
         ax.yaxis.set_major_locator(MaxNLocator(4))  # few ticks: each is five artists
         ax.yaxis.set_label_coords(_YLABEL_X, 0.5)
+    for ax in axes[:-1]:  # a ticker of its own (sharex shares one), without ticks
+        ax.xaxis.major = Ticker()
+        ax.xaxis.set_major_locator(NullLocator())
+        ax.xaxis.set_major_formatter(NullFormatter())
     axes[-1].xaxis.set_major_locator(MaxNLocator(8))
     axes[-1].set_xlabel("t [s]")
     return fig, axes
+
+
+def _time_grid(fig, axes) -> None:
+    """The bottom panel's time ticks as a grid line and tick marks in the panels above it:
+    in each, one line through every tick (the grid's style, under the data, as an axis's
+    grid is) and one line of tick marks along its bottom edge (in the figure, outside the
+    panel, as a tick's mark is)."""
+    import matplotlib as mpl
+    from matplotlib.lines import TICKDOWN, Line2D
+
+    bottom = axes[-1]
+    lo, hi = sorted(bottom.get_xlim())
+    eps = 1e-10 * (hi - lo)
+    locs = np.array([x for x in bottom.xaxis.get_majorticklocs() if lo - eps <= x <= hi + eps])
+    if not locs.size:
+        return
+    rc = mpl.rcParams
+    gx = np.repeat(locs, 3)
+    gy = np.tile([0.0, 1.0, np.nan], locs.size)
+    for ax in axes[:-1]:
+        tr = ax.get_xaxis_transform()
+        ax.add_artist(Line2D(gx, gy, transform=tr, color=rc["grid.color"],
+                             linestyle=rc["grid.linestyle"], zorder=1.5, gid="time grid",
+                             **_GRID))
+        fig.add_artist(Line2D(locs, np.zeros_like(locs), transform=tr, linestyle="None",
+                              marker=TICKDOWN, markersize=rc["xtick.major.size"],
+                              markeredgewidth=rc["xtick.major.width"],
+                              color=rc["xtick.color"], gid="time ticks"))
 
 
 def _finish(fig, axes, t, n: int, title: str) -> None:
@@ -174,6 +225,7 @@ def _finish(fig, axes, t, n: int, title: str) -> None:
         title += " - no data"
     elif n > 1 and t[-1] > t[0]:
         axes[0].set_xlim(t[0], t[-1])
+    _time_grid(fig, axes)
     fig.suptitle(title, y=0.985)
 
 
