@@ -16,6 +16,7 @@ import numpy as np
 
 from . import csvblocks, proof
 from .csvblocks import rows_text
+from .figure_job import FigureJob
 from .master import Master, Observer, RunResult
 from .scenario import Scenario
 from .system import record_columns
@@ -321,9 +322,26 @@ class RunOutput:
 
 def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
                  realtime: float | None = None, progress: bool | None = None,
-                 figures: bool = True, observers: list[Observer] | None = None,
+                 figures: bool | FigureJob = True, observers: list[Observer] | None = None,
                  fmu=None) -> RunOutput:
-    """Run a scenario; with out_dir, write results.csv, summary.json and the figures."""
+    """Run a scenario; with out_dir, write results.csv, summary.json and the figures.
+
+    The figures are drawn by a child process started here, which loads matplotlib while
+    the run goes (:mod:`quadcosim.cosim.figure_job`); ``figures`` may also be a
+    :class:`FigureJob` started earlier by the caller (the caller closes it). A figure that
+    cannot be drawn raises (OSError, FigureError) once results.csv and summary.json are
+    written."""
+    own = None
+    if figures is True and out_dir is not None and not scenario.connections:
+        own = figures = FigureJob.start()
+    try:
+        return _run(scenario, out_dir, realtime, progress, figures, observers, fmu)
+    finally:
+        if own is not None:
+            own.close()
+
+
+def _run(scenario, out_dir, realtime, progress, figures, observers, fmu) -> RunOutput:
     units, connections = scenario.build(fmu=fmu)
     T = scenario.simulation.T
     out = Path(out_dir) if out_dir is not None else None
@@ -351,6 +369,12 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
     master = Master(units, connections, step=T, observers=obs, realtime=realtime)
     result = master.run(n, script=scenario.script_runner(T))
     data = recorder.arrays
+    # fig4 and fig5 plot the built-in loop's columns: drawn while the summary is made
+    drawing = out is not None and isinstance(figures, FigureJob) and not declared
+    if drawing:
+        c = scenario.controller
+        figures.submit(data, out, title=f"{scenario.name}: {result.status}",
+                       saturation={"theta": c.M_theta1, "phi": c.M_phi1})
     if summary_recorder is not None:  # absent quantities are NaN in the summary
         n_rows = len(data["time"])
         data = {**{k: np.full(n_rows, math.nan) for k in COLUMNS}, **summary_recorder.arrays,
@@ -364,12 +388,6 @@ def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
         files.append(out / "results.csv")
         (out / "summary.json").write_text(summary_json(summary))
         files.append(out / "summary.json")
-        if figures and not declared:  # fig4 and fig5 plot the built-in loop's columns
-            from .plots import write_figures
-
-            c = scenario.controller
-            files += write_figures(out / "results.csv", out,
-                                   title=f"{scenario.name}: {result.status}",
-                                   saturation={"theta": c.M_theta1, "phi": c.M_phi1},
-                                   results=recorder.arrays)
+        if drawing:
+            files += figures.wait()
     return RunOutput(result, summary, recorder.data, files)

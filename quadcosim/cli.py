@@ -353,10 +353,21 @@ def _os_error(e: OSError, urls: list[str], opened: int | None = None) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from quadcosim.cosim.run import run_scenario
-
     if args.scenario.lower().endswith(".ssp"):
         return _run_ssp(args)
+    if args.no_figures:
+        return _run_scenario(args, False)
+    # first of all: the child that draws the figures loads matplotlib meanwhile
+    from quadcosim.cosim.figure_job import FigureJob
+
+    with FigureJob.start() as figures:
+        return _run_scenario(args, figures)
+
+
+def _run_scenario(args: argparse.Namespace, figures) -> int:
+    from quadcosim.cosim.figure_job import FigureError
+    from quadcosim.cosim.run import run_scenario
+
     scenario = _load(args.scenario, args)
     if scenario is None:
         return 2
@@ -379,10 +390,13 @@ def _run(args: argparse.Namespace) -> int:
         with _StopOnSignals() as stop:
             output = run_scenario(scenario, out, realtime=realtime,
                                   progress=False if args.no_progress else None,
-                                  figures=not args.no_figures, observers=[stop, *observers])
+                                  figures=figures, observers=[stop, *observers])
     except OSError as e:
         print(f"quadcosim: {_os_error(e, args.mavlink or [], bridge and len(bridge.links))}",
               file=sys.stderr)
+        return 1
+    except FigureError as e:  # results.csv and summary.json are written
+        print(f"quadcosim: {e}", file=sys.stderr)
         return 1
     r, s = output.result, output.summary
     print(f"{scenario.name}: {r.status} at t = {r.t_end:.3f} s ({r.steps} steps, "
@@ -718,7 +732,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.func is not _sweep and threading.current_thread() is threading.main_thread():
         old = signal.signal(signal.SIGTERM, _raise_signalled)
     try:
-        return args.func(args)
+        code = args.func(args)
+        if argv is None and args.func is _run:
+            # the process ends here, its files closed: the interpreter's final collection
+            # of every object (60-100 ms after a run) is left out
+            import gc
+
+            gc.freeze()
+        return code
     except BuildError as e:
         print(f"quadcosim: the plant FMU cannot be built: {e}", file=sys.stderr)
         return 1

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import csv
+import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -285,3 +290,100 @@ def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, whic
     # stacked panels do not overlap one another
     for upper, lower in zip(fig.axes, fig.axes[1:], strict=False):
         assert lower.get_window_extent(r).y1 < upper.get_window_extent(r).y0
+
+
+# ---- the figure process (quadcosim.cosim.figure_job) ---------------------------------
+
+def test_the_figure_process_draws_the_pngs_this_process_draws(data, tmp_path):
+    from quadcosim.cosim.figure_job import FigureJob
+
+    d, _ = _with_saturation_flags(data)  # every column that is sent, and one that is not
+    kwargs = {"title": "hover: completed", "saturation": {"theta": 2.0, "phi": 1.5}}
+    with FigureJob.start() as job:
+        job.submit(d, tmp_path / "child", **kwargs)
+        paths = job.wait()
+    assert paths == [tmp_path / "child" / "fig4.png", tmp_path / "child" / "fig5.png"]
+    here = plots.write_figures(None, tmp_path / "here", results=d, **kwargs)
+    for drawn, expected in zip(paths, here, strict=True):
+        assert drawn.read_bytes() == expected.read_bytes(), drawn.name
+
+
+def test_the_figure_process_names_a_png_it_cannot_write(data, tmp_path):
+    from quadcosim.cosim.figure_job import FigureJob
+
+    (tmp_path / "fig5.png").mkdir()  # not a file that can be written
+    with FigureJob.start() as job:
+        job.submit(data, tmp_path)
+        with pytest.raises(OSError) as e:
+            job.wait()
+    assert e.value.filename == str(tmp_path / "fig5.png")
+    assert e.value.strerror == "Is a directory"
+    assert png_shape(tmp_path / "fig4.png") == (1000, 800)  # the other one is written
+
+
+def test_a_failure_in_the_figure_process_is_reported_with_its_reason(data, tmp_path):
+    from quadcosim.cosim.figure_job import FigureError, FigureJob
+
+    with FigureJob.start() as job:
+        job.submit({k: v for k, v in data.items() if k != "psi_ref"}, tmp_path)
+        with pytest.raises(FigureError, match="fig4: ValueError: missing .*psi_ref"):
+            job.wait()
+
+
+def test_a_figure_process_given_nothing_is_ended_by_close():
+    from quadcosim.cosim.figure_job import FigureJob
+
+    job = FigureJob.start()
+    proc = job.proc
+    assert proc is not None and proc.poll() is None
+    job.close()
+    assert proc.returncode is not None
+
+
+HOVER = Path(__file__).resolve().parent.parent / "scenarios" / "hover.toml"
+
+
+def test_run_reports_a_figure_it_cannot_write_and_keeps_the_other_files(tmp_path, fmu_path):
+    out = tmp_path / "o"
+    (out / "fig4.png").mkdir(parents=True)
+    proc = subprocess.run([sys.executable, "-m", "quadcosim.cli", "run", str(HOVER),
+                           "--stop-time", "1", "--no-progress", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"quadcosim: cannot write {out / 'fig4.png'}: Is a directory"]
+    with open(out / "results.csv", newline="") as f:
+        assert len(list(csv.reader(f))) == 1 + 14 + 1
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert png_shape(out / "fig5.png") == (800, 800)
+
+
+def test_ctrl_c_stops_the_run_and_its_figures_are_still_drawn(tmp_path, fmu_path):
+    """Ctrl-C at a terminal signals the whole foreground process group: the run stops at
+    a communication point, and the figure process (in a session of its own) draws."""
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "quadcosim.cli", "run", str(HOVER),
+                             "--realtime", "1", "--stop-time", "60", "--no-progress",
+                             "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path, start_new_session=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # a few points written: the run is going
+        csv_path = out / "results.csv"
+        if csv_path.exists() and csv_path.read_text().count("\n") > 10:
+            break
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    else:
+        proc.kill()
+        pytest.fail("the run did not start within 60 s")
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stdout + stderr
+    assert "Traceback" not in stdout + stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["reason"] == "stopped by SIGINT"
+    for name, shape in (("fig4.png", (1000, 800)), ("fig5.png", (800, 800))):
+        assert f"  wrote {out / name}" in stdout.splitlines()
+        assert png_shape(out / name) == shape

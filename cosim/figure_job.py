@@ -1,0 +1,237 @@
+"""Figures 4 and 5 drawn by a child process that loads matplotlib while the run goes.
+
+matplotlib takes about as long to import as the whole 20 s hover run takes to set up and
+fly, so a run that writes figures starts the child first (:meth:`FigureJob.start`, which
+imports the standard library only): the child imports numpy, matplotlib and
+:mod:`quadcosim.cosim.plots` and loads the font on one processor while the run goes on
+the other, then waits for the recorded columns. :meth:`FigureJob.submit` sends them when
+the run ends and :meth:`FigureJob.wait` returns the paths of the two PNGs once both are
+written, or raises: :class:`OSError` (with the file's name) when a PNG cannot be written,
+:class:`FigureError` for any other failure of the child, with its message.
+:meth:`FigureJob.close` ends a child that was given nothing to draw (a failed set-up).
+
+The child (``python -P -m quadcosim.cosim.figure_job``) draws the two figures in two
+processes where ``os.fork`` exists (it forks once its imports are done, so the second
+process costs no second import), else one after the other. It runs in a session of its
+own: Ctrl-C at the terminal reaches the run, which stops at a communication point and
+then has its figures drawn, not the child. If the parent dies, the child's input closes
+and it exits without drawing.
+
+The wire: one line of JSON (the output folder, the title, the saturation levels, the
+column names, the number of rows), then the columns as native float64, one after the
+other. The answer: one line of JSON on the child's stdout, ``{"paths": [...]}`` or
+``{"error": ..., "errno": ..., "filename": ...}``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+
+#: the columns sent to the child: what figures 4 and 5 plot (plots.REQUIRED_COLUMNS and
+#: the saturation flags of fig. 5)
+COLUMNS: tuple[str, ...] = (
+    "time", "x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref", "psi_ref",
+    "u", "tau_psi", "tau_theta", "tau_phi", "w1", "w2", "w3", "w4",
+    *(f"sat{i}_{a}" for a in ("theta", "phi") for i in range(1, 5)),
+)
+#: the longest wait for the child's answer once it has the data [s]
+TIMEOUT = 300.0
+
+
+class FigureError(RuntimeError):
+    """The figures could not be drawn (the message says why); the run's other files are
+    written."""
+
+
+class FigureJob:
+    """One child process that draws fig4.png and fig5.png of one run."""
+
+    def __init__(self, proc: subprocess.Popen | None):
+        self.proc = proc
+        self._sent = False
+        self._here: tuple = ()
+        self._out = Path()
+
+    @classmethod
+    def start(cls) -> FigureJob:
+        """Start the child; it loads matplotlib at once. If no child can be started, the
+        job draws in this process when :meth:`submit` is called."""
+        # one BLAS thread: the child does no linear algebra, and numpy starts faster
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+        try:
+            proc = subprocess.Popen(
+                [sys.executable, "-P", "-m", __name__],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                start_new_session=True, env=env)
+        except OSError:
+            proc = None
+        return cls(proc)
+
+    def submit(self, results: Mapping, out_dir: str | Path, title: str | None = None,
+               saturation: Mapping[str, float] | None = None) -> None:
+        """Send the recorded columns (``{name: 1-D array}``, the same length each) and what
+        the figures need; returns at once (the child draws). Columns other than COLUMNS
+        are not sent."""
+        out = self._out = Path(out_dir)
+        self._sent = True
+        if self.proc is None:  # no child: wait() draws here
+            self._here = (results, out, title, saturation)
+            return
+        import numpy as np
+
+        names = [c for c in COLUMNS if c in results]
+        n = len(results["time"]) if "time" in results else 0
+        head = {"out": str(out), "title": title,
+                "saturation": {k: float(v) for k, v in (saturation or {}).items()},
+                "columns": names, "rows": n}
+        body = b"".join(np.ascontiguousarray(results[c], dtype=np.float64).tobytes()
+                        for c in names)
+        stdin, self.proc.stdin = self.proc.stdin, None  # communicate() leaves it alone
+        try:
+            stdin.write(json.dumps(head).encode() + b"\n" + body)
+            stdin.close()
+        except OSError:  # the child has died: wait() says why
+            pass
+
+    def wait(self, timeout: float = TIMEOUT) -> list[Path]:
+        """Wait until both PNGs are written; their paths. Raises OSError or FigureError."""
+        if not self._sent:
+            raise FigureError("no data was sent to the figure process")
+        if self.proc is None:
+            from .plots import write_figures
+
+            results, out, title, saturation = self._here
+            return write_figures(None, out, title=title, saturation=saturation,
+                                 results=results)
+        proc, self.proc = self.proc, None
+        try:
+            out, err = proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            raise FigureError(f"the figure process did not finish within {timeout:g} s")\
+                from None
+        answer = _answer(out)
+        if proc.returncode == 0 and answer.get("paths"):
+            return [self._out / "fig4.png", self._out / "fig5.png"]
+        if answer.get("errno") is not None:
+            raise OSError(answer["errno"], answer.get("strerror") or answer.get("error"),
+                          answer.get("filename"))
+        why = answer.get("error") or _last_line(err) or f"exit status {proc.returncode}"
+        raise FigureError(f"the figures could not be drawn: {why}")
+
+    def close(self) -> None:
+        """End the child if it is still running (given nothing, or not waited for)."""
+        proc, self.proc = self.proc, None
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+        if proc is not None:
+            proc.communicate()
+
+    def __enter__(self) -> FigureJob:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _answer(out: bytes) -> dict:
+    for line in reversed(out.decode("utf-8", "replace").splitlines()):
+        try:
+            value = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(value, dict):
+            return value
+    return {}
+
+
+def _last_line(err: bytes) -> str:
+    lines = [s for s in err.decode("utf-8", "replace").splitlines() if s.strip()]
+    return lines[-1].strip() if lines else ""
+
+
+# ---- the child -----------------------------------------------------------------------
+
+def _read_exactly(f, n: int) -> bytes | None:
+    data = f.read(n)
+    return data if len(data) == n else None
+
+
+def _draw(which: str, results, head: dict) -> dict:
+    """Draw one figure; {} or the error as a dict for the answer."""
+    from . import plots
+
+    path = Path(head["out"]) / f"{which}.png"
+    try:
+        if which == "fig4":
+            plots.figure4(results, path, head["title"])
+        else:
+            plots.figure5(results, path, head["title"], head["saturation"] or None)
+    except OSError as e:
+        return {"error": str(e), "errno": e.errno, "strerror": e.strerror,
+                "filename": e.filename if e.filename is not None else str(path)}
+    except Exception as e:  # noqa: BLE001 - the parent is told, whatever it was
+        return {"error": f"{which}: {type(e).__name__}: {e}"}
+    return {}
+
+
+def _child() -> int:
+    import numpy as np
+
+    from . import plots
+
+    plots.preload()
+    inp = sys.stdin.buffer
+    line = inp.readline()
+    if not line.endswith(b"\n"):  # closed with nothing to draw
+        return 0
+    head = json.loads(line)
+    n, names = int(head["rows"]), list(head["columns"])
+    body = _read_exactly(inp, 8 * n * len(names))
+    if body is None:  # the parent died while sending
+        return 0
+    table = np.frombuffer(body, dtype=np.float64).reshape(len(names), n)
+    results = {name: table[j] for j, name in enumerate(names)}
+    sys.stdout.flush()
+    if hasattr(os, "fork"):
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # the second process: fig5
+            os.close(r)
+            code = 0
+            try:
+                os.write(w, json.dumps(_draw("fig5", results, head)).encode())
+            except BaseException:  # noqa: BLE001 - never return into the parent's code
+                code = 1
+            os._exit(code)
+        os.close(w)
+        errors = [_draw("fig4", results, head)]
+        with os.fdopen(r, "rb") as f:
+            text = f.read()
+        _, status = os.waitpid(pid, 0)
+        try:
+            errors.append(json.loads(text) if text else
+                          {"error": f"fig5: the drawing process ended ({status})"})
+        except ValueError:
+            errors.append({"error": f"fig5: {text[:200]!r}"})
+    else:
+        errors = [_draw("fig4", results, head), _draw("fig5", results, head)]
+    failed = [e for e in errors if e]
+    if failed:
+        print(json.dumps(failed[0]))
+        return 1
+    print(json.dumps({"paths": [str(Path(head["out"]) / f"{w}.png")
+                                for w in ("fig4", "fig5")]}))
+    return 0
+
+
+if __name__ == "__main__":
+    code = _child()
+    sys.stdout.flush()
+    os._exit(code)  # the answer is out: no teardown of matplotlib for the parent to wait on
