@@ -17,6 +17,13 @@ the table gives the median and the lowest of the repeats, and the ratios of the 
 3. the fixed cost of ``quadcosim run``: one communication step, no figures (imports,
    scenario, FMU instantiation, files).
 
+The time of a process runs from its start to its exit, and the main job's figures are
+checked to be whole PNGs at each exit (the process that draws them is waited for). The
+CPU column is the processor time of a run, its child processes included: the main job
+draws its figures in a process of their own beside the run, so its wall time is shorter
+than its processor time where a second processor is free, and a machine busy with other
+work narrows that gap (the load average is printed).
+
     python bench/bench_main_job.py [--repeat 5] [--long 1500]
 """
 
@@ -25,6 +32,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import resource
 import statistics
 import subprocess
 import sys
@@ -43,13 +51,23 @@ def _quadcosim() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "quadcosim.cli"]
 
 
-def _time(cmd: list[str]) -> float:
+def _time(cmd: list[str]) -> tuple[float, float]:
+    """Wall time and processor time (user + system, the process and every process it
+    waited for) of one run of ``cmd``."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stdout}{p.stderr}")
-    return wall
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+
+def _complete_png(path: Path) -> bool:
+    """A whole PNG: its signature first and its IEND chunk last."""
+    data = path.read_bytes()
+    return data[:8] == b"\x89PNG\r\n\x1a\n" and data[-12:-4] == b"\x00\x00\x00\x00IEND"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -80,9 +98,22 @@ def main(argv: list[str] | None = None) -> int:
         for cmd in cmds.values():  # warm-up: caches, the FMU build, .pyc files
             _time(cmd)
         w: dict[str, list[float]] = {k: [] for k in cmds}
+        cpu: dict[str, list[float]] = {k: [] for k in cmds}
+        load = [os.getloadavg()[0]]
         for _ in range(args.repeat):
             for key, cmd in cmds.items():
-                w[key].append(_time(cmd))
+                if key == "main":
+                    for f in (out / "main").glob("fig*.png"):
+                        f.unlink()
+                wall, used = _time(cmd)
+                w[key].append(wall)
+                cpu[key].append(used)
+                # the figures are whole when the command has exited: their drawing is
+                # inside the time measured
+                if key == "main" and not all(_complete_png(out / "main" / f)
+                                             for f in ("fig4.png", "fig5.png")):
+                    raise RuntimeError("the main job exited before its figures were written")
+        load.append(os.getloadavg()[0])
         files = sorted(p.name for p in (out / "main").iterdir())
 
     med = {k: statistics.median(v) for k, v in w.items()}
@@ -94,9 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     print("quadcosim's main job against the scipy script (whole processes, wall time)")
     print(f"{args.repeat} repeats, interleaved, after one warm-up; Python "
           f"{platform.python_version()}, {platform.machine()}, {os.cpu_count()} CPUs")
-    print(f"main job's files: {', '.join(files)}")
+    print(f"main job's files: {', '.join(files)} (the figures whole at every exit)")
+    print(f"load average (1 min) before and after the repeats: {load[0]:.2f}, {load[1]:.2f} "
+          "(the processes that the main job runs side by side need a free processor)")
     print()
-    head = f"{'':<58} {'median s':>9} {'lowest s':>9}"
+    head = f"{'':<58} {'median s':>9} {'lowest s':>9} {'CPU s':>7}"
     print(head)
     print("-" * len(head))
     rows = (("main", "quadcosim run hover.toml (figures), end to end"),
@@ -106,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
             ("base_long", f"scipy script, {args.long:g} s"),
             ("run_one", "quadcosim run --no-figures, one step (fixed cost)"))
     for key, what in rows:
-        print(f"{what:<58} {med[key]:>9.3f} {low[key]:>9.3f}")
+        print(f"{what:<58} {med[key]:>9.3f} {low[key]:>9.3f} "
+              f"{statistics.median(cpu[key]):>7.3f}")
     print()
     head = f"{'per simulated second':<58} {'ms':>9}"
     print(head)
