@@ -726,6 +726,10 @@ def main(argv: list[str] | None = None) -> int:
     from quadcosim.fmu import BuildError
 
     args = build_parser().parse_args(argv)
+    if argv is None and args.func is _run:
+        # this process is the run: one BLAS thread (the loop's arrays are a few numbers
+        # long; numpy starts 40-50 ms faster), unless the environment says otherwise
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     # until a run installs its own handling (which stops it at a communication point),
     # SIGTERM ends the command as Ctrl-C does, with a message (a sweep has its own)
     old = None
