@@ -61,8 +61,9 @@ class FigureJob:
     def start(cls) -> FigureJob:
         """Start the child; it loads matplotlib at once. If no child can be started, the
         job draws in this process when :meth:`submit` is called."""
-        # one BLAS thread: the child does no linear algebra, and numpy starts faster
-        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+        # one BLAS thread (unless the environment says otherwise): the child does no
+        # linear algebra, and numpy starts faster
+        env = {"OPENBLAS_NUM_THREADS": "1", **os.environ}
         try:
             proc = subprocess.Popen(
                 [sys.executable, "-P", "-m", __name__],
