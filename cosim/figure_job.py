@@ -182,9 +182,25 @@ def _draw(which: str, results, head: dict) -> dict:
     return {}
 
 
+def _lean_matplotlib() -> None:
+    """Before matplotlib is imported: leave out the ``set()`` signatures and docstrings.
+
+    As matplotlib defines each of its artist classes (about a hundred), it writes for the
+    class's ``set()`` method a signature and a docstring listing every property of the
+    class (for ``help()`` and editors): about a quarter of its import. A process that
+    only draws has no use for them; ``set()`` itself, and everything that draws, are
+    unchanged (the PNGs are byte for byte those of an unmodified matplotlib: the tests
+    compare them). Nothing is changed if matplotlib has no such step."""
+    from matplotlib import artist
+
+    if callable(getattr(artist.Artist, "_update_set_signature_and_docstring", None)):
+        artist.Artist._update_set_signature_and_docstring = classmethod(lambda cls: None)
+
+
 def _child() -> int:
     import numpy as np
 
+    _lean_matplotlib()
     from . import plots
 
     plots.preload()
