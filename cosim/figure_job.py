@@ -183,18 +183,28 @@ def _draw(which: str, results, head: dict) -> dict:
 
 
 def _lean_matplotlib() -> None:
-    """Before matplotlib is imported: leave out the ``set()`` signatures and docstrings.
+    """Before matplotlib is imported: leave out the property tables of its docstrings.
 
     As matplotlib defines each of its artist classes (about a hundred), it writes for the
     class's ``set()`` method a signature and a docstring listing every property of the
-    class (for ``help()`` and editors): about a quarter of its import. A process that
-    only draws has no use for them; ``set()`` itself, and everything that draws, are
-    unchanged (the PNGs are byte for byte those of an unmodified matplotlib: the tests
-    compare them). Nothing is changed if matplotlib has no such step."""
+    class, and fills the same tables into other docstrings (for ``help()`` and editors):
+    about a third of its import. A process that only draws has no use for them;
+    ``set()`` itself, and everything that draws, are unchanged (the PNGs are byte for
+    byte those of an unmodified matplotlib: the tests compare them). Nothing is changed
+    where matplotlib has no such steps."""
     from matplotlib import artist
 
+    _docstring = sys.modules.get("matplotlib._docstring")  # imported by artist
     if callable(getattr(artist.Artist, "_update_set_signature_and_docstring", None)):
         artist.Artist._update_set_signature_and_docstring = classmethod(lambda cls: None)
+    loader = getattr(_docstring, "_ArtistKwdocLoader", None)
+    missing = getattr(loader, "__missing__", None)
+    if isinstance(loader, type) and issubclass(loader, dict) and callable(missing):
+
+        def no_table(self, key):  # "%(Line2D:kwdoc)s" in a docstring: left empty
+            return "" if key.endswith(":kwdoc") else missing(self, key)
+
+        loader.__missing__ = no_table
 
 
 def _child() -> int:
