@@ -413,11 +413,8 @@ class MissionSection(_Strict):
 Coordinate = Annotated[float, Field(ge=-veh.MAX_RANGE, le=veh.MAX_RANGE, allow_inf_nan=False)]
 
 
-class FencePolygonSection(_Strict):
-    """A polygon zone: its vertices (x, y) [m] in order, at least three."""
-
-    inclusion: bool = True
-    vertices: list[tuple[Coordinate, Coordinate]] = Field(min_length=3)
+class _ZoneSection(_Strict):
+    """A zone of the geofence, refused with the vehicle's reason where it has one."""
 
     @model_validator(mode="after")
     def _zone(self):
@@ -426,24 +423,24 @@ class FencePolygonSection(_Strict):
             raise ValueError(why)
         return self
 
+
+class FencePolygonSection(_ZoneSection):
+    """A polygon zone: its vertices (x, y) [m] in order, at least three."""
+
+    inclusion: bool = True
+    vertices: list[tuple[Coordinate, Coordinate]] = Field(min_length=3)
+
     def zone(self) -> veh.FenceZone:
         return veh.FenceZone(self.inclusion, tuple((x, y) for x, y in self.vertices))
 
 
-class FenceCircleSection(_Strict):
+class FenceCircleSection(_ZoneSection):
     """A circle zone: its centre (x, y) and radius [m]."""
 
     inclusion: bool = True
     x: Coordinate
     y: Coordinate
     radius: Annotated[float, Field(gt=0, le=veh.FENCE_RADIUS_MAX, allow_inf_nan=False)]
-
-    @model_validator(mode="after")
-    def _zone(self):
-        why = self.zone().problem()
-        if why:
-            raise ValueError(why)
-        return self
 
     def zone(self) -> veh.FenceZone:
         return veh.FenceZone(self.inclusion, center=(self.x, self.y), radius=self.radius)

@@ -983,6 +983,10 @@ BAD_FENCE = [
      "key 'fence.circles.0.inclusion': Input should be a valid boolean"),
     ("[fence]\ncircles = [{ x = 5000, y = 0, radius = 1 }]",
      "key 'fence.circles.0.x': Input should be less than or equal to 1000 (got 5000)"),
+    ("[fence]\ncircles = [{ x = 800, y = 800, radius = 1 }]",  # each within, not both
+     "key 'fence.circles.0': circle centre more than 1000 m away"),
+    ("[fence]\npolygons = [{ vertices = [[0, 0], [900, 900], [0, 900]] }]",
+     "key 'fence.polygons.0': vertex 1 more than 1000 m away"),
     ("[fence]\npolygons = []", "key 'fence': a [fence] needs polygons or circles"),
     ("[fence]\nzones = []", "unknown key 'fence.zones'"),
     ("[rally]\npoints = []",
