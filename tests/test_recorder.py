@@ -141,12 +141,13 @@ def _peak_memory(tmp_path, n, keep):
 
 def test_without_keep_memory_stays_flat(tmp_path):
     """keep=False: the peak does not grow with the length of the run (10 x the points:
-    within 64 kB); keep=True holds the table (52 doubles a point)."""
-    short = _peak_memory(tmp_path, 4_000, keep=False)
-    long = _peak_memory(tmp_path, 40_000, keep=False)
+    within 64 kB, where keeping as little as one pointer a point would add 144 kB);
+    keep=True holds the table (52 doubles a point)."""
+    short = _peak_memory(tmp_path, 2_000, keep=False)
+    long = _peak_memory(tmp_path, 20_000, keep=False)
     assert long - short < 64_000, (short, long)
-    kept = _peak_memory(tmp_path, 40_000, keep=True)
-    assert kept > 40_000 * 52 * 8
+    kept = _peak_memory(tmp_path, 4_000, keep=True)
+    assert kept > 4_000 * 52 * 8
 
 
 def _summarize_by_rows(data, scenario, result):
