@@ -59,11 +59,29 @@ CASES = [("hover", ()), ("gust", ()), ("noisy-sensor", ()), ("tracking", ()),
          ("hover", ("initial.x=3", "initial.y=-4", "initial.z=1", "initial.theta=0.3"))]
 
 
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Each case's run with the recorder in this process (background=False), made once for
+    the tests that look at different things of it (the file, the summary)."""
+    done = {}
+
+    def get(name, overrides):
+        if (name, overrides) not in done:
+            done[name, overrides] = _run(name, tmp_path_factory.mktemp(name), *overrides)
+        return done[name, overrides]
+
+    return get
+
+
 @pytest.mark.parametrize("background", [False, True])
 @pytest.mark.parametrize(("name", "overrides"), CASES)
 def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, overrides,
-                                                              background):
-    _, rec, ref, result = _run(name, tmp_path, *overrides, background=background)
+                                                              background, runs):
+    if background:
+        _, rec, ref, result = _run(name, tmp_path, *overrides, background=True)
+    else:
+        _, rec, ref, result = runs(name, overrides)
+        tmp_path = rec.path.parent
     assert rec._writer is None  # the helper, if any, has finished
     assert result.status == "completed"
     new, old = (tmp_path / "results.csv").read_bytes(), (tmp_path / "rows.csv").read_bytes()
@@ -201,8 +219,8 @@ def _summarize_by_rows(data, scenario, result):
 
 
 @pytest.mark.parametrize(("name", "overrides"), CASES)
-def test_summary_equals_a_point_by_point_evaluation(tmp_path, name, overrides):
-    s, rec, _, result = _run(name, tmp_path, *overrides)
+def test_summary_equals_a_point_by_point_evaluation(name, overrides, runs):
+    s, rec, _, result = runs(name, overrides)
     got = summarize(rec.arrays, s, result)
     want = _summarize_by_rows(rec.data, s, result)
     for key, value in want.items():
