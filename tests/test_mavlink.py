@@ -55,11 +55,11 @@ def test_message_interval_changes_a_stream_rate(vehicle):
     g = vehicle.gcs
     ack = g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 25000)
     assert ack.result == ACCEPTED
-    n = len(g.collect("ATTITUDE", 2.0))
-    assert 60 <= n <= 100  # 40 Hz requested
+    n = len(g.collect("ATTITUDE", 1.0))
+    assert 30 <= n <= 50  # 40 Hz requested (the default is 10 Hz)
     g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
     g.collect("ATTITUDE", 0.2)
-    assert len(g.collect("ATTITUDE", 1.0)) == 0  # disabled
+    assert len(g.collect("ATTITUDE", 0.5)) == 0  # disabled (10 Hz would send 5)
     g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)
     assert 7 <= len(g.collect("ATTITUDE", 1.0)) <= 13  # back to the default 10 Hz
     bad = g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, NAN)

@@ -143,12 +143,13 @@ def test_signing_ignores_unsigned_commands_and_signs_telemetry(tmp_path):
     v = Served([f"udpout:127.0.0.1:{port}"], tmp_path, signing_key=key, max_seconds=60)
     try:
         signed = GCS(port, signing_key=key)
-        hb = signed.wait("HEARTBEAT", 3)
+        hb = signed.conn.messages["HEARTBEAT"]  # the one the station waited for
         assert hb.get_signed()  # telemetry goes out signed
         assert signed.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148).result == ACCEPTED
         signed.close()
         plain = GCS(port)
-        assert plain.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148, timeout=2) is None
+        # an answer comes within milliseconds (the signed station's above): none in 1 s
+        assert plain.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 148, timeout=1) is None
         assert v.bridge.counters["unsigned_rejected"] > 0
         plain.close()
         # a wrong key: its commands are ignored (and it cannot verify the telemetry)

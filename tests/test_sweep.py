@@ -588,7 +588,7 @@ scenario = "{base}"
 
 
 def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path, monkeypatch, capsys):
-    """The command in this process (``cli.main``), the connection given 2 s, not 10 s."""
+    """The command in this process (``cli.main``), the connection given 0.5 s, not 10 s."""
     import socket
 
     from quadcosim.cli import main
@@ -597,7 +597,7 @@ def test_an_unreachable_scheduler_is_one_error_line(tmp_path, fmu_path, monkeypa
     with socket.socket() as s:  # a loopback port that nothing listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    monkeypatch.setattr(backends, "CONNECT_TIMEOUT", 2)
+    monkeypatch.setattr(backends, "CONNECT_TIMEOUT", 0.5)
     monkeypatch.chdir(tmp_path)
     rc = main(["sweep", str(write_spec(tmp_path)), "--scheduler", f"tcp://127.0.0.1:{port}",
                "--out", str(tmp_path / "out")])
