@@ -22,6 +22,7 @@ import subprocess
 import sys
 import tempfile
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -257,6 +258,40 @@ def _pack(stage: Path, fmu: Path) -> None:
                 z.write(path, path.relative_to(stage).as_posix())
 
 
+def _build_into(cached: Path, guid: str, binary: bool) -> None:
+    """Build the FMU in a private folder beside ``cached``, then rename it into place."""
+    with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
+        stage = Path(tmp) / "fmu"
+        write_sources(stage / "sources", guid)
+        (stage / "modelDescription.xml").write_text(model_description(guid))
+        if binary:
+            plat, ext = _platform()
+            (stage / "binaries" / plat).mkdir(parents=True)
+            _compile(stage / "sources", stage / "binaries" / plat /
+                     f"{MODEL_IDENTIFIER}{ext}")
+        part = Path(tmp) / "out.fmu"
+        _pack(stage, part)
+        os.replace(part, cached)
+
+
+@contextmanager
+def _build_lock(folder: Path):
+    """One build at a time in a cache folder: processes that start together (test workers,
+    a sweep's pool on a fresh machine) wait for the first, then find its FMU. Without
+    ``fcntl`` (Windows) they build side by side, each renaming its file into place."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    with open(folder / "build.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def build_fmu(out: str | os.PathLike | None = None, *, binary: bool = True,
               force: bool = False) -> Path:
     """Return the path of a built ``Quadrotor.fmu``, building it if needed.
@@ -278,18 +313,9 @@ def build_fmu(out: str | os.PathLike | None = None, *, binary: bool = True,
     cached = cache_dir() / f"{MODEL_IDENTIFIER}-{digest[:16]}{suffix}.fmu"
     if force or not cached.exists():
         cached.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
-            stage = Path(tmp) / "fmu"
-            write_sources(stage / "sources", guid)
-            (stage / "modelDescription.xml").write_text(model_description(guid))
-            if binary:
-                plat, ext = _platform()
-                (stage / "binaries" / plat).mkdir(parents=True)
-                _compile(stage / "sources", stage / "binaries" / plat /
-                         f"{MODEL_IDENTIFIER}{ext}")
-            part = Path(tmp) / "out.fmu"
-            _pack(stage, part)
-            os.replace(part, cached)
+        with _build_lock(cached.parent):
+            if force or not cached.exists():  # not built meanwhile by another process
+                _build_into(cached, guid, binary)
     if out is None:
         return cached
     out = Path(out)

@@ -88,7 +88,13 @@ def test_a_relative_cache_folder_and_fmu_path_work(tmp_path, fmu_path, monkeypat
 
 
 def test_concurrent_builds_are_safe(tmp_path):
-    env = {**os.environ, "QUADCOSIM_CACHE_DIR": str(tmp_path / "cache")}
+    """Four processes build at once into an empty cache: one FMU, compiled once (the
+    others wait for it), valid, and no build folder left behind."""
+    log = tmp_path / "compiles.log"
+    cc = tmp_path / "cc"  # the compiler, counting its runs
+    cc.write_text(f'#!/bin/sh\necho run >> "{log}"\nexec {os.environ.get("CC", "cc")} "$@"\n')
+    cc.chmod(0o755)
+    env = {**os.environ, "QUADCOSIM_CACHE_DIR": str(tmp_path / "cache"), "CC": str(cc)}
     code = "from quadcosim.fmu import build_fmu; print(build_fmu())"
     procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(4)]
@@ -96,6 +102,7 @@ def test_concurrent_builds_are_safe(tmp_path):
     assert all(p.returncode == 0 for p in procs), outs
     paths = {o.strip() for o, _ in outs}
     assert len(paths) == 1
+    assert log.read_text().splitlines() == ["run"]
     assert validate_fmu(paths.pop()) == []
     leftovers = [p.name for p in (tmp_path / "cache").iterdir() if p.name.startswith(".build")]
     assert leftovers == []
