@@ -27,6 +27,20 @@ def hover_speed(params: dict | None = None) -> float:
     return math.sqrt(p["m"] * p["g"] / (4.0 * p["k"]))
 
 
+#: The longest modules, started first so that the two workers of ``-n 2`` (pyproject's
+#: addopts; ``--dist loadscope``: a module's tests run in one worker, in file order, and
+#: share its fixtures) end together; those that fly or flood in real time alternate with
+#: those that only compute. The other modules follow in their usual order.
+LONGEST_FIRST = ("test_mavlink_robustness", "test_sweep", "test_mavlink_flood", "test_valgrind",
+                 "test_mavsdk", "test_recorder", "test_mavlink", "test_build",
+                 "test_mavproxy", "test_hostile_input", "test_mavlink_flight", "test_analysis")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
+
+
 @pytest.fixture(scope="session")
 def fmu_path():
     return build_fmu()
