@@ -20,9 +20,9 @@ NAN = float("nan")
 
 @pytest.fixture(scope="module")
 def vehicle(tmp_path_factory):
-    # 3 times real time: the heartbeat and the streams keep their wall-clock rates; the
+    # 6 times real time: the heartbeat and the streams keep their wall-clock rates; the
     # flight's waits count simulated seconds
-    with served(tmp_path_factory.mktemp("serve"), realtime=3.0, max_seconds=200) as v:
+    with served(tmp_path_factory.mktemp("serve"), realtime=6.0, max_seconds=200) as v:
         gcs = GCS(v.port)
         v.gcs = gcs
         yield v
