@@ -29,16 +29,44 @@ def hover_speed(params: dict | None = None) -> float:
 
 #: The longest modules, started first so that the two workers of ``-n 2`` (pyproject's
 #: addopts; ``--dist loadscope``: a module's tests run in one worker, in file order, and
-#: share its fixtures) end together; those that fly or flood in real time alternate with
-#: those that only compute. The other modules follow in their usual order.
-LONGEST_FIRST = ("test_mavlink_robustness", "test_sweep", "test_mavlink_flood", "test_valgrind",
-                 "test_mavsdk", "test_recorder", "test_mavlink", "test_build",
-                 "test_mavproxy", "test_hostile_input", "test_mavlink_flight", "test_analysis")
+#: share its fixtures) end together. The other modules follow in their usual order.
+LONGEST_FIRST = ("test_sweep", "test_mavlink_robustness", "test_valgrind", "test_mavlink_flood",
+                 "test_mavsdk", "test_recorder", "test_mavlink", "test_mavproxy",
+                 "test_hostile_input", "test_mavlink_flight", "test_analysis", "test_build")
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "alone: the test runs while no other test does (its checks are timings "
+                   "that another test's load on the cores would spoil: floods, deadlines)")
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
+
+
+@pytest.fixture(autouse=True)
+def _alone_when_marked(request, tmp_path_factory):
+    """With several workers: a test marked ``alone`` takes the run lock exclusively, every
+    other test takes it shared, so that an ``alone`` test waits for the other worker's
+    current test to end and the other worker waits for it. A turnstile taken first keeps
+    the shared takers from starving the exclusive one (flock favours neither)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        yield
+        return
+    import fcntl
+
+    folder = tmp_path_factory.getbasetemp().parent  # the workers' common folder
+    alone = request.node.get_closest_marker("alone") is not None
+    with open(folder / "turnstile.lock", "a") as gate, open(folder / "run.lock", "a") as run:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(run, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(run, fcntl.LOCK_UN)
 
 
 @pytest.fixture(scope="session")

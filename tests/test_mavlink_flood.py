@@ -67,6 +67,7 @@ def settle(counters, key, timeout=10.0):
         time.sleep(0.3)
 
 
+@pytest.mark.alone
 @pytest.mark.parametrize("kind", ["NAMED_VALUE_FLOAT", "PARAM_VALUE"])
 def test_a_flood_of_unique_names_leaves_memory_flat(tmp_path, kind):
     """pymavlink's post_message kept a copy of every message per name, parameter id and
@@ -93,6 +94,7 @@ def test_a_flood_of_unique_names_leaves_memory_flat(tmp_path, kind):
     assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
 
 
+@pytest.mark.alone
 def test_commands_during_and_right_after_a_flood_are_answered_within_1_s(tmp_path):
     """300,000 datagrams (heartbeats, unused messages, commands and setpoints for this
     vehicle and others, parameter reads and writes, junk) from one hostile peer forging

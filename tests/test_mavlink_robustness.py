@@ -450,6 +450,7 @@ def flood(gcs_port: int, kind: str, rate=FLOOD_RATE, seconds=FLOOD_SECONDS):
     return json.loads(out), t_start, t_stop
 
 
+@pytest.mark.alone
 @pytest.mark.parametrize("kind", ["HEARTBEAT", "PARAM_REQUEST_READ"])
 def test_flood_keeps_the_deadlines(tmp_path, kind):
     """10,000 msg/s for FLOOD_SECONDS: the run does not fail, the vehicle's 1 Hz
