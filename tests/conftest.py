@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from contextlib import contextmanager
 
 # pymavlink picks MAVLink 1 or 2 once, at its first import: the ground stations of the
 # tests (and the tlog reader) speak MAVLink 2, as the vehicle does.
@@ -30,8 +31,8 @@ def hover_speed(params: dict | None = None) -> float:
 #: The longest modules, started first so that the two workers of ``-n 2`` (pyproject's
 #: addopts; ``--dist loadscope``: a module's tests run in one worker, in file order, and
 #: share its fixtures) end together. The other modules follow in their usual order.
-LONGEST_FIRST = ("test_sweep", "test_mavlink_robustness", "test_valgrind", "test_mavlink_flood",
-                 "test_mavsdk", "test_recorder", "test_mavlink", "test_mavproxy",
+LONGEST_FIRST = ("test_mavlink_robustness", "test_sweep", "test_mavlink_flood", "test_valgrind",
+                 "test_mavsdk", "test_mavproxy", "test_recorder", "test_mavlink",
                  "test_hostile_input", "test_mavlink_flight", "test_analysis", "test_build")
 
 
@@ -46,27 +47,56 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
 
 
-@pytest.fixture(autouse=True)
-def _alone_when_marked(request, tmp_path_factory):
-    """With several workers: a test marked ``alone`` takes the run lock exclusively, every
-    other test takes it shared, so that an ``alone`` test waits for the other worker's
-    current test to end and the other worker waits for it. A turnstile taken first keeps
-    the shared takers from starving the exclusive one (flock favours neither)."""
-    if "PYTEST_XDIST_WORKER" not in os.environ:
-        yield
-        return
+#: Modules whose module-scoped fixture flies a served vehicle in real time with a client
+#: that reads wall-clock output: they hold the run lock shared from their set-up to their
+#: tear-down, so that no ``alone`` test floods the cores meanwhile.
+HELD_WHOLE = ("test_mavproxy",)
+
+
+@contextmanager
+def _run_lock(folder, exclusive: bool):
+    """The workers' run lock: exclusive for an ``alone`` test, shared for any other. A
+    turnstile taken first keeps the shared takers from starving an exclusive one (flock
+    favours neither)."""
     import fcntl
 
-    folder = tmp_path_factory.getbasetemp().parent  # the workers' common folder
-    alone = request.node.get_closest_marker("alone") is not None
     with open(folder / "turnstile.lock", "a") as gate, open(folder / "run.lock", "a") as run:
         fcntl.flock(gate, fcntl.LOCK_EX)
-        fcntl.flock(run, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(run, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
         fcntl.flock(gate, fcntl.LOCK_UN)
         try:
             yield
         finally:
             fcntl.flock(run, fcntl.LOCK_UN)
+
+
+def _workers_folder(tmp_path_factory):
+    """The folder common to the workers (None without workers)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return None
+    return tmp_path_factory.getbasetemp().parent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _held_whole_module(request, tmp_path_factory):
+    folder = _workers_folder(tmp_path_factory)
+    if folder is None or request.module.__name__ not in HELD_WHOLE:
+        yield False
+        return
+    with _run_lock(folder, exclusive=False):
+        yield True
+
+
+@pytest.fixture(autouse=True)
+def _alone_when_marked(request, tmp_path_factory, _held_whole_module):
+    """With several workers, a test marked ``alone`` waits for the other worker's current
+    test to end, and the other worker waits for it."""
+    folder = _workers_folder(tmp_path_factory)
+    if folder is None or _held_whole_module:  # held already: taking it again could deadlock
+        yield
+        return
+    with _run_lock(folder, request.node.get_closest_marker("alone") is not None):
+        yield
 
 
 @pytest.fixture(scope="session")
