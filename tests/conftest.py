@@ -47,10 +47,10 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
 
 
-#: Modules whose module-scoped fixture flies a served vehicle in real time with a client
-#: that reads wall-clock output: they hold the run lock shared from their set-up to their
-#: tear-down, so that no ``alone`` test floods the cores meanwhile.
-HELD_WHOLE = ("test_mavproxy",)
+#: Modules that run alone as a whole, from their module fixtures' set-up to their tear-down:
+#: the MAVProxy session (its module fixture) reads MAVProxy's console, whose prompt, under
+#: another test's load, can land in front of an answer's line.
+ALONE_WHOLE = ("test_mavproxy",)
 
 
 @contextmanager
@@ -78,21 +78,21 @@ def _workers_folder(tmp_path_factory):
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _held_whole_module(request, tmp_path_factory):
+def _alone_whole_module(request, tmp_path_factory):
     folder = _workers_folder(tmp_path_factory)
-    if folder is None or request.module.__name__ not in HELD_WHOLE:
+    if folder is None or request.module.__name__ not in ALONE_WHOLE:
         yield False
         return
-    with _run_lock(folder, exclusive=False):
+    with _run_lock(folder, exclusive=True):
         yield True
 
 
 @pytest.fixture(autouse=True)
-def _alone_when_marked(request, tmp_path_factory, _held_whole_module):
+def _alone_when_marked(request, tmp_path_factory, _alone_whole_module):
     """With several workers, a test marked ``alone`` waits for the other worker's current
     test to end, and the other worker waits for it."""
     folder = _workers_folder(tmp_path_factory)
-    if folder is None or _held_whole_module:  # held already: taking it again could deadlock
+    if folder is None or _alone_whole_module:  # held already: taking it again would deadlock
         yield
         return
     with _run_lock(folder, request.node.get_closest_marker("alone") is not None):
