@@ -30,9 +30,10 @@ def hover_speed(params: dict | None = None) -> float:
 
 #: The longest modules, started first so that the two workers of ``-n 2`` (pyproject's
 #: addopts; ``--dist loadscope``: a module's tests run in one worker, in file order, and
-#: share its fixtures) end together. The other modules follow in their usual order.
-LONGEST_FIRST = ("test_mavlink_robustness", "test_sweep", "test_mavlink_flood", "test_valgrind",
-                 "test_mavsdk", "test_mavproxy", "test_recorder", "test_mavlink",
+#: share its fixtures) end together; the one that runs alone as a whole comes first, while
+#: the other worker has no long test to finish. The others follow in their usual order.
+LONGEST_FIRST = ("test_mavproxy", "test_mavlink_robustness", "test_sweep", "test_mavlink_flood",
+                 "test_valgrind", "test_mavsdk", "test_recorder", "test_mavlink",
                  "test_hostile_input", "test_mavlink_flight", "test_analysis", "test_build")
 
 

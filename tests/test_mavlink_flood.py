@@ -67,7 +67,6 @@ def settle(counters, key, timeout=10.0):
         time.sleep(0.3)
 
 
-@pytest.mark.alone
 @pytest.mark.parametrize("kind", ["NAMED_VALUE_FLOAT", "PARAM_VALUE"])
 def test_a_flood_of_unique_names_leaves_memory_flat(tmp_path, kind):
     """pymavlink's post_message kept a copy of every message per name, parameter id and
