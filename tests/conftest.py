@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+from contextlib import contextmanager
 
 # pymavlink picks MAVLink 1 or 2 once, at its first import: the ground stations of the
 # tests (and the tlog reader) speak MAVLink 2, as the vehicle does.
@@ -25,6 +26,78 @@ def hover_speed(params: dict | None = None) -> float:
     """Motor speed at which the four thrusts carry the weight: w = sqrt(m g / (4 k)), (5)."""
     p = {**DEFAULTS, **(params or {})}
     return math.sqrt(p["m"] * p["g"] / (4.0 * p["k"]))
+
+
+#: The longest modules, started first so that the two workers of ``-n 2`` (pyproject's
+#: addopts; ``--dist loadscope``: a module's tests run in one worker, in file order, and
+#: share its fixtures) end together; the one that runs alone as a whole comes first, while
+#: the other worker has no long test to finish. The others follow in their usual order.
+LONGEST_FIRST = ("test_mavproxy", "test_mavlink_robustness", "test_sweep", "test_mavlink_flood",
+                 "test_valgrind", "test_mavsdk", "test_recorder", "test_mavlink",
+                 "test_hostile_input", "test_mavlink_flight", "test_analysis", "test_build")
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "alone: the test runs while no other test does (its checks are timings "
+                   "that another test's load on the cores would spoil: floods, deadlines)")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(rank)))
+
+
+#: Modules that run alone as a whole, from their module fixtures' set-up to their tear-down:
+#: the MAVProxy session (its module fixture) reads MAVProxy's console, whose prompt, under
+#: another test's load, can land in front of an answer's line.
+ALONE_WHOLE = ("test_mavproxy",)
+
+
+@contextmanager
+def _run_lock(folder, exclusive: bool):
+    """The workers' run lock: exclusive for an ``alone`` test, shared for any other. A
+    turnstile taken first keeps the shared takers from starving an exclusive one (flock
+    favours neither)."""
+    import fcntl
+
+    with open(folder / "turnstile.lock", "a") as gate, open(folder / "run.lock", "a") as run:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(run, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(run, fcntl.LOCK_UN)
+
+
+def _workers_folder(tmp_path_factory):
+    """The folder common to the workers (None without workers)."""
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        return None
+    return tmp_path_factory.getbasetemp().parent
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _alone_whole_module(request, tmp_path_factory):
+    folder = _workers_folder(tmp_path_factory)
+    if folder is None or request.module.__name__ not in ALONE_WHOLE:
+        yield False
+        return
+    with _run_lock(folder, exclusive=True):
+        yield True
+
+
+@pytest.fixture(autouse=True)
+def _alone_when_marked(request, tmp_path_factory, _alone_whole_module):
+    """With several workers, a test marked ``alone`` waits for the other worker's current
+    test to end, and the other worker waits for it."""
+    folder = _workers_folder(tmp_path_factory)
+    if folder is None or _alone_whole_module:  # held already: taking it again would deadlock
+        yield
+        return
+    with _run_lock(folder, request.node.get_closest_marker("alone") is not None):
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -20,9 +20,9 @@ NAN = float("nan")
 
 @pytest.fixture(scope="module")
 def vehicle(tmp_path_factory):
-    # 3 times real time: the heartbeat and the streams keep their wall-clock rates; the
+    # 6 times real time: the heartbeat and the streams keep their wall-clock rates; the
     # flight's waits count simulated seconds
-    with served(tmp_path_factory.mktemp("serve"), realtime=3.0, max_seconds=200) as v:
+    with served(tmp_path_factory.mktemp("serve"), realtime=6.0, max_seconds=200) as v:
         gcs = GCS(v.port)
         v.gcs = gcs
         yield v
@@ -55,11 +55,11 @@ def test_message_interval_changes_a_stream_rate(vehicle):
     g = vehicle.gcs
     ack = g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 25000)
     assert ack.result == ACCEPTED
-    n = len(g.collect("ATTITUDE", 2.0))
-    assert 60 <= n <= 100  # 40 Hz requested
+    n = len(g.collect("ATTITUDE", 1.0))
+    assert 30 <= n <= 50  # 40 Hz requested (the default is 10 Hz)
     g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
     g.collect("ATTITUDE", 0.2)
-    assert len(g.collect("ATTITUDE", 1.0)) == 0  # disabled
+    assert len(g.collect("ATTITUDE", 0.5)) == 0  # disabled (10 Hz would send 5)
     g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 0)
     assert 7 <= len(g.collect("ATTITUDE", 1.0)) <= 13  # back to the default 10 Hz
     bad = g.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, NAN)
