@@ -49,8 +49,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 #: Modules that run alone as a whole, from their module fixtures' set-up to their tear-down:
-#: the MAVProxy session (its module fixture) reads MAVProxy's console, whose prompt, under
-#: another test's load, can land in front of an answer's line.
+#: the MAVProxy session (its module fixture) flies in real time and waits on MAVProxy's
+#: console with wall-clock timeouts of a few seconds.
 ALONE_WHOLE = ("test_mavproxy",)
 
 

@@ -263,7 +263,7 @@ def session(tmp_path_factory):
             n = mp.send("arm throttle")
             steps["arm_ack"] = mp.expect(r"Got COMMAND_ACK: COMPONENT_ARM_DISARM: \w+", 5, n)
             steps["armed"] = mp.until(lambda: b.armed, 5)
-            steps["mavproxy_armed"] = mp.expect(r"^ARMED$", 3, n)  # from the heartbeat
+            steps["mavproxy_armed"] = mp.expect(r"(^|> )ARMED$", 3, n)  # from the heartbeat
             n = mp.send(f"takeoff {TAKEOFF_ALT}")
             steps["takeoff_ack"] = mp.expect(r"Got COMMAND_ACK: NAV_TAKEOFF: \w+", 5, n)
             zs, end = [], time.monotonic() + 8.0
@@ -358,7 +358,7 @@ def test_param_set_real32_and_int32(session):
 
 def test_arm_throttle(session):
     s, relay = session["steps"], session["relay"]
-    assert s["arm_ack"] == "Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", \
+    assert s["arm_ack"].endswith("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED"), \
         session["mavproxy_output"]
     assert s["armed"] and session["armed_at_end"]
     assert s["mavproxy_armed"], session["mavproxy_output"]
@@ -378,7 +378,8 @@ def test_takeoff_is_accepted_and_climbs(session):
     acks = [m for m in relay.vehicle_sent("COMMAND_ACK")
             if m.command == mavlink.MAV_CMD_NAV_TAKEOFF]
     assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED]
-    assert s["takeoff_ack"] == "Got COMMAND_ACK: NAV_TAKEOFF: ACCEPTED"
+    # the console's prompt ("LOITER> ") can land in front of the line
+    assert s["takeoff_ack"].endswith("Got COMMAND_ACK: NAV_TAKEOFF: ACCEPTED"), s["takeoff_ack"]
     assert s["mode_takeoff"] and s["takeoff_complete"], session["mavproxy_output"]
     zs = session["z"]
     assert session["z_before_takeoff"] < 0.01
@@ -402,7 +403,7 @@ def test_takeoff_holds_the_takeoff_altitude(session):
 def test_wp_load_is_accepted_and_stored(session):
     s, relay = session["steps"], session["relay"]
     assert s["wp_sent"] == f"Sent all {len(WAYPOINTS)} waypoints", session["mavproxy_output"]
-    assert s["wp_ack"] == "Got MISSION_ACK: TYPE_MISSION: ACCEPTED"
+    assert s["wp_ack"].endswith("Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
     acks = relay.vehicle_sent("MISSION_ACK")
     assert acks and acks[0].type == mavlink.MAV_MISSION_ACCEPTED
     assert relay.gcs_sent("MISSION_COUNT")[0].count == len(WAYPOINTS)
@@ -431,7 +432,7 @@ def test_wp_load_as_mission_item_floats(session):
     s, relay = session["steps"], session["relay"]
     assert len(relay.gcs_sent("MISSION_ITEM")) >= 1  # MAVProxy did send the float form
     assert s["wp_float_sent"] == f"Sent all {len(WAYPOINTS)} waypoints"
-    assert s["wp_float_ack"] == "Got MISSION_ACK: TYPE_MISSION: ACCEPTED"
+    assert s["wp_float_ack"].endswith("Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
     assert not session["mission_upload_pending"]
 
 
@@ -541,7 +542,7 @@ def test_mavproxy_replays_the_tlog(session):
                 time.sleep(delay)
             sock.sendto(m.get_msgbuf(), ("127.0.0.1", port))
         assert mp.expect(r"Detected vehicle 1:1", 2), mp.text
-        assert mp.expect(r"^ARMED$", 2), mp.text
+        assert mp.expect(r"(^|> )ARMED$", 2), mp.text
         assert mp.expect(r"^TAKEOFF> |Mode TAKEOFF", 2), mp.text
         assert mp.expect(r"AP: Takeoff complete", 2), mp.text
     finally:
