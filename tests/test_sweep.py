@@ -393,34 +393,47 @@ def test_killing_a_local_worker_mid_sweep(small, tmp_path):
 
 # ---- resuming ------------------------------------------------------------------------
 
-def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
-    """SIGINT (Ctrl-C) to ``quadcosim sweep`` midway, then the same command again."""
-    sweep, folder, _ = small
+def _sweep_midway(tmp_path, runs_done: int):
+    """``quadcosim sweep`` of 30 runs started in a session of its own (so that a signal to
+    the group reaches the sweep and its pool's processes, as a terminal's Ctrl-C does),
+    once ``runs_done`` runs are done: the process, its output folder, its process group
+    (the sweep, the fork server, workers) and the number of runs planned."""
+    import psutil
+
     spec = write_spec(tmp_path, SMALL.replace("samples = 6", "samples = 30"))
     total = len(load_spec(spec).runs)
     out = tmp_path / "out"
     args = [sys.executable, "-m", "quadcosim.cli", "sweep", str(spec), "--out", str(out),
             "--workers", "2", "--no-progress", "--no-figures"]
-    # in a session of its own, so that SIGINT goes to the whole group as a terminal's
-    # Ctrl-C does: the sweep and its pool's processes
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=tmp_path, start_new_session=True)
     log = out / "runs.jsonl"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        if log.exists() and len(log.read_text().splitlines()) >= 5:
+        if log.exists() and len(log.read_text().splitlines()) >= runs_done:
             break
         time.sleep(0.01)
-    import psutil
-
     group = [p for p in psutil.process_iter(["pid"]) if _pgid(p.pid) == proc.pid]
     assert len(group) >= 3  # the sweep, the fork server, workers
-    os.killpg(proc.pid, signal.SIGINT)
+    return proc, out, group, total, spec
+
+
+def _stopped(proc, group, code: int, says: str) -> None:
+    """The sweep ended with ``code`` and one message, and left no process behind."""
+    import psutil
+
     stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stdout + stderr
-    assert "interrupted" in stderr and "Traceback" not in stderr, stderr
+    assert proc.returncode == code, stdout + stderr
+    assert says in stderr and "Traceback" not in stderr, stderr
     gone, alive = psutil.wait_procs(group, timeout=10)
     assert not alive, f"left behind: {alive}"
+
+
+def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
+    """SIGINT (Ctrl-C) to ``quadcosim sweep`` midway, then the same command again."""
+    proc, out, group, total, spec = _sweep_midway(tmp_path, 5)
+    os.killpg(proc.pid, signal.SIGINT)
+    _stopped(proc, group, 130, "interrupted")
     first = jsonl_keys(out)
     assert 5 <= len(first) < total
     assert len(table(out)) == len(first)  # the table of what was done is written
@@ -449,29 +462,9 @@ def test_sigterm_to_the_sweep_alone_stops_its_pool_and_keeps_what_is_done(small,
     """SIGTERM to the sweep's process only (as a process manager or a CI timeout sends
     it): its workers and fork server do not outlive it, the runs done and their table are
     kept, and it ends with 128 + SIGTERM and one line saying so."""
-    spec = write_spec(tmp_path, SMALL.replace("samples = 6", "samples = 30"))
-    total = len(load_spec(spec).runs)
-    out = tmp_path / "out"
-    args = [sys.executable, "-m", "quadcosim.cli", "sweep", str(spec), "--out", str(out),
-            "--workers", "2", "--no-progress", "--no-figures"]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tmp_path, start_new_session=True)
-    log = out / "runs.jsonl"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if log.exists() and len(log.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.01)
-    import psutil
-
-    group = [p for p in psutil.process_iter(["pid"]) if _pgid(p.pid) == proc.pid]
-    assert len(group) >= 3  # the sweep, the fork server, workers
+    proc, out, group, total, _ = _sweep_midway(tmp_path, 3)
     proc.send_signal(signal.SIGTERM)
-    stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGTERM, stdout + stderr
-    assert "stopped by SIGTERM" in stderr and "Traceback" not in stderr, stderr
-    gone, alive = psutil.wait_procs(group, timeout=10)
-    assert not alive, f"left behind: {alive}"
+    _stopped(proc, group, 128 + signal.SIGTERM, "stopped by SIGTERM")
     done = jsonl_keys(out)
     assert 3 <= len(done) < total
     assert len(table(out)) == len(done)
