@@ -93,3 +93,33 @@ def cli_here(capsys, *args, cwd):
         os.chdir(here)
     out = capsys.readouterr()
     return subprocess.CompletedProcess(args, code, out.out, out.err)
+
+
+def start_run(tmp_path, scenario, *extra, figures=False, own_session=False):
+    """``quadcosim run SCENARIO`` in real time for 60 s as a child process, once a few
+    points are in its results.csv (the run is going): the process and its output folder.
+    ``own_session``: in a session of its own, so that a signal to its group reaches the
+    whole command, as a terminal's Ctrl-C does."""
+    import subprocess
+    import sys
+    import time
+
+    import pytest
+
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "quadcosim.cli", "run", str(scenario),
+                             "--realtime", "1", "--stop-time", "60", "--no-progress",
+                             "--out", str(out), *extra, *([] if figures else ["--no-figures"])],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=tmp_path, start_new_session=own_session)
+    csv_path = out / "results.csv"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if csv_path.exists() and csv_path.read_text().count("\n") > 10:
+            break
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    else:
+        proc.kill()
+        pytest.fail("the run did not start within 60 s")
+    return proc, out

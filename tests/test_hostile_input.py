@@ -28,6 +28,7 @@ from quadcosim.cosim import scenario as scenario_module
 from quadcosim.cosim.scenario import ScenarioError, load, loads
 from quadcosim.cosim.sweep import SpecError, load_spec
 
+from helpers import start_run
 from vehicle import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -397,23 +398,7 @@ def test_an_unwritable_output_is_one_line(tmp_path):
 # ---- signals --------------------------------------------------------------------------
 
 def _start_run(tmp_path: Path, *extra) -> tuple[subprocess.Popen, Path]:
-    out = tmp_path / "o"
-    proc = subprocess.Popen([sys.executable, "-m", "quadcosim.cli", "run", str(HOVER),
-                             "--realtime", "1", "--stop-time", "60", "--no-figures",
-                             "--no-progress", "--out", str(out), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tmp_path)
-    csv_path = out / "results.csv"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # a few points written: the run is going
-        if csv_path.exists() and csv_path.read_text().count("\n") > 10:
-            break
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail("the run did not start within 60 s")
-    return proc, out
+    return start_run(tmp_path, HOVER, *extra)
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,8 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from quadcosim.cosim import plots  # noqa: E402
+
+from helpers import start_run  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 T = 1.0 / 14.0
@@ -362,22 +363,7 @@ def test_run_reports_a_figure_it_cannot_write_and_keeps_the_other_files(tmp_path
 def test_ctrl_c_stops_the_run_and_its_figures_are_still_drawn(tmp_path, fmu_path):
     """Ctrl-C at a terminal signals the whole foreground process group: the run stops at
     a communication point, and the figure process (in a session of its own) draws."""
-    out = tmp_path / "o"
-    proc = subprocess.Popen([sys.executable, "-m", "quadcosim.cli", "run", str(HOVER),
-                             "--realtime", "1", "--stop-time", "60", "--no-progress",
-                             "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            cwd=tmp_path, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # a few points written: the run is going
-        csv_path = out / "results.csv"
-        if csv_path.exists() and csv_path.read_text().count("\n") > 10:
-            break
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail("the run did not start within 60 s")
+    proc, out = start_run(tmp_path, HOVER, figures=True, own_session=True)
     os.killpg(proc.pid, signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stdout + stderr
