@@ -110,9 +110,10 @@ class Link:
         truncated one leaves must not swallow the next (from the same peer or another)."""
         counters = self.counters
         if not self.datagrams:
-            if not self._connected():
-                return 0
-            data = self.conn.recv(4096)
+            with self.lock:  # pymavlink reconnects in recv: no send meets a socket half made
+                if not self._connected():
+                    return 0
+                data = self.conn.recv(4096)
             if not data:
                 return 0
             buf = self._stream
@@ -190,10 +191,10 @@ class Link:
             s.timestamp = max(s.timestamp, stamp)
 
     def send(self, msg) -> None:
-        if getattr(self.conn, "port", True) is None:  # a tcp: peer gone: see _connected
-            self.counters["send_errors"] += 1
-            return
         with self.lock:
+            if getattr(self.conn, "port", True) is None:  # a tcp: peer gone: see _connected
+                self.counters["send_errors"] += 1
+                return
             try:
                 self.conn.mav.send(msg)
             except OSError:  # a client that is gone: keep serving the others
