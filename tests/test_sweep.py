@@ -470,6 +470,30 @@ def test_sigterm_to_the_sweep_alone_stops_its_pool_and_keeps_what_is_done(small,
     assert len(table(out)) == len(done)
 
 
+def test_ctrl_c_between_a_lines_writing_and_its_noting_keeps_file_and_table_one(
+        small, tmp_path, monkeypatch):
+    """Ctrl-C can fall between the store's writing of a run's line and its noting of it
+    (one bytecode apart): the table written then has what the file has, no fewer."""
+    from quadcosim.cosim.sweep import SweepInterrupted
+    from quadcosim.cosim.sweep import store as store_module
+
+    sweep, _, _ = small
+    kept, calls = store_module._kept, []
+
+    def interrupted_on_the_third(rec):  # called by Store.add once the line is written
+        calls.append(rec["key"])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return kept(rec)
+
+    monkeypatch.setattr(store_module, "_kept", interrupted_on_the_third)
+    out = tmp_path / "out"
+    with pytest.raises(SweepInterrupted) as e:
+        run_sweep(sweep, out, workers=1, progress=False, figures=False)
+    assert len(jsonl_keys(out)) == 3
+    assert len(e.value.output.rows) == len(table(out)) == 3
+
+
 def test_a_torn_last_line_is_redone_once(small, tmp_path):
     sweep, folder, _ = small
     import shutil

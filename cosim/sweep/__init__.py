@@ -126,6 +126,7 @@ def run_sweep(sweep: Sweep, out: str | Path, *, workers: int | None = None,
                     _run_local(todo, context, local_workers(workers), done, log)
         except KeyboardInterrupt:
             interrupted = True
+            store.resync()
         except SpecError as e:  # the cluster failed: what is done is kept and written
             aborted = SpecError([*e.lines, f"{executed} runs done are kept in {out}; run the "
                                  "same command again to do the rest"])

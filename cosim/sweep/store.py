@@ -81,6 +81,14 @@ class Store:
         self.results[run.key] = _kept(rec)
         return rec
 
+    def resync(self) -> None:
+        """The results as the file has them, after an interruption: Ctrl-C may fall
+        between a line's writing and its noting here (or cut a line short)."""
+        with contextlib.suppress(OSError):
+            self._file.flush()
+        self.results, self.torn = {}, 0
+        self._read()
+
     def close(self) -> None:
         with contextlib.suppress(OSError):
             self._file.flush()
