@@ -79,6 +79,11 @@ PX4_MIN_VERSION = (1, 4, 1)
 # PlanManager / QGCMAVLink: MAV_MISSION_TYPE
 MISSION, FENCE, RALLY = (C.MAV_MISSION_TYPE_MISSION, C.MAV_MISSION_TYPE_FENCE,
                          C.MAV_MISSION_TYPE_RALLY)
+# GeoFenceManager.cc (_planManagerLoadComplete): the fence items it takes
+FENCE_COMMANDS = {C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                  C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION,
+                  C.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, C.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+                  C.MAV_CMD_NAV_FENCE_RETURN_POINT}
 # ComponentInformationManager / CompInfo: COMP_METADATA_TYPE
 COMP_METADATA_TYPE_GENERAL, COMP_METADATA_TYPE_PARAMETER = 0, 1
 MSG_ID_PROTOCOL_VERSION, MSG_ID_COMPONENT_INFORMATION, MSG_ID_COMPONENT_METADATA = 300, 395, 397
@@ -361,6 +366,8 @@ class QGC:
         self.request_standard_modes()
         self.request_component_information()
         self.load_parameters()
+        # Vehicle::_parametersReady -> _sendQGCTimeToVehicle
+        self.send(C.MAVLink_system_time_message(int(time.time() * 1e6), 0))
         for mission_type in (MISSION, FENCE, RALLY):
             self.plan_read(mission_type)
 
@@ -784,9 +791,15 @@ class QGC:
                     deadline = request_item()
                 else:
                     deadline = time.monotonic() + PLAN_RETRY_TIMEOUT_S
-        self.plans[mission_type] = [items[i] for i in sorted(items)]
+        plan = [items[i] for i in sorted(items)]
+        # GeoFenceManager / RallyPointManager: what they take from the items loaded
+        allowed = {FENCE: FENCE_COMMANDS, RALLY: {C.MAV_CMD_NAV_RALLY_POINT}}.get(mission_type)
+        for it in plan:
+            if allowed is not None and it.command not in allowed:
+                raise QGCError(f"{label} load: Unsupported command {it.command}")
+        self.plans[mission_type] = plan
         self.log.append(f"{label}: {len(items)} items")
-        return self.plans[mission_type]
+        return plan
 
     def plan_write(self, mission_type: int, items: list[dict]) -> None:
         """PlanManager::writeMissionItems (PX4: no home item): MISSION_COUNT, each
@@ -850,9 +863,14 @@ class QGC:
             power = p("BAT1_SOURCE") == -1 or (p("BAT1_V_CHARGED") != 0 and
                                                p("BAT1_V_EMPTY") != 0 and p("BAT1_N_CELLS") != 0)
         for name in ("RTL_RETURN_ALT", "COM_DL_LOSS_T", "NAV_DLL_ACT", "NAV_RCL_ACT",
-                     "GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "BAT_LOW_THR",
-                     "BAT_CRIT_THR", "BAT_EMERGEN_THR", "RTL_LAND_DELAY"):
-            p(name)  # the Safety page's parameters
+                     "GF_ACTION", "GF_MAX_HOR_DIST", "GF_MAX_VER_DIST", "RTL_LAND_DELAY",
+                     # the toolbar's battery indicator (PX4BatteryIndicator.qml)
+                     "BAT_LOW_THR", "BAT_CRIT_THR", "BAT_EMERGEN_THR",
+                     # the takeoff slider's minimum, Change Max Ground Speed
+                     # (PX4FirmwarePlugin: minimumTakeoffAltitudeMeters,
+                     # maximumHorizontalSpeedMultirotor)
+                     "MIS_TAKEOFF_ALT", "MPC_XY_VEL_MAX"):
+            p(name)  # the Safety page's parameters, and the toolbar's and Fly view's
         return {
             "Airframe": p("SYS_AUTOSTART") != 0,
             "Radio": joystick_only or all(p(f"RC_MAP_{a}") != 0 for a in
