@@ -895,6 +895,18 @@ class QGC:
             s.onboard_control_sensors_enabled
         return healthy and all(self.setup_complete().values())
 
+    def main_status(self) -> str:
+        """The toolbar's main status (MainStatusIndicator.qml): armed, Flying or Landing
+        from EXTENDED_SYS_STATE (Vehicle::_handleExtendedSysState), else Armed; disarmed,
+        Ready To Fly or Not Ready."""
+        if self.tm.armed:
+            if self.tm.landed_state == C.MAV_LANDED_STATE_LANDING:
+                return "Landing"
+            if self.tm.landed_state in (C.MAV_LANDED_STATE_TAKEOFF, C.MAV_LANDED_STATE_IN_AIR):
+                return "Flying"
+            return "Armed"
+        return "Ready To Fly" if self.ready_to_fly() else "Not Ready"
+
     # ---- the Fly view (GuidedActionsController -> Vehicle -> PX4FirmwarePlugin) --------
     def set_flight_mode(self, name: str) -> None:
         """FirmwarePlugin::_setFlightModeAndValidate: Vehicle::setFlightMode (PX4 does not

@@ -61,7 +61,7 @@ def _connected(q: QGC) -> None:
     # setup pages
     setup = q.setup_complete()
     assert all(setup.values()), f"setup required: {[k for k, v in setup.items() if not v]}"
-    assert q.ready_to_fly(), "not Ready To Fly"
+    assert q.main_status() == "Ready To Fly"
 
 
 def test_qgc_connects_and_flies_the_fly_view(tmp_path):
@@ -78,6 +78,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             # Arm, Disarm (on the ground)
             q.arm()
             q.wait("armed", lambda tm: tm.armed, 3.0)
+            assert q.main_status() == "Armed"
             q.disarm()
             q.wait("disarmed", lambda tm: not tm.armed, 3.0)
 
@@ -87,6 +88,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             q.wait("Takeoff mode", lambda tm: q.flight_mode in ("Takeoff", "Hold"), 3.0)
             q.wait("takeoff altitude", lambda tm: abs(tm.alt_rel - TAKEOFF_ALT) < 0.05, 30.0)
             q.wait("Hold after takeoff", lambda tm: q.flight_mode == "Hold", 10.0)
+            q.wait("Flying", lambda tm: q.main_status() == "Flying", 3.0)
             n0, e0, _ = _settled(q, 0.5)
 
             # Go to location, paused mid-leg: stops short of the target, where it was
@@ -162,6 +164,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             if q.tm.armed:
                 q.disarm()
             q.wait("disarmed", lambda tm: not tm.armed, 5.0)
+            assert q.main_status() == "Ready To Fly"
             assert not q.problems, f"error messages: {q.problems}"
         except QGCError as e:
             raise AssertionError(f"{e}\nsteps: {q.log[-12:]}\ntexts: {q.texts[-8:]}") from e
