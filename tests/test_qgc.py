@@ -46,18 +46,22 @@ def _connected(q: QGC) -> None:
     # standard modes: the modes the Fly view switches to are in the vehicle's list
     for name in ("Takeoff", "Hold", "Mission", "Return", "Land", "Orbit", "Position"):
         assert PX4_CUSTOM[name] in q.available_modes, f"{name} not in AVAILABLE_MODES"
-    # parameters and their metadata: every QC_ parameter described, with units, range
-    # and default, its value in range
+    # parameters and their metadata: every QC_ parameter described, with its range and
+    # default, its value in range; units where it has some (as PX4's metadata, a unitless
+    # one has none): a speed in m/s, a radius in m
     qc = [n for n in q.params if n.startswith("QC_")]
     assert qc, "no QC_ parameters"
     for name in qc:
         meta = q.param_metadata.get(name)
         assert meta is not None, f"{name}: no metadata"
-        for key in ("shortDesc", "units", "min", "max", "default"):
+        for key in ("shortDesc", "min", "max", "default"):
             assert key in meta, f"{name}: metadata without {key}"
         assert meta["shortDesc"], f"{name}: empty description"
+        assert meta.get("units", "x"), f"{name}: empty units"
         assert meta["min"] <= q.params[name][0] <= meta["max"], f"{name} out of its range"
         assert meta["min"] <= meta["default"] <= meta["max"], f"{name}: default out of range"
+    assert q.param_metadata["QC_MIS_SPEED"].get("units") == "m/s"
+    assert q.param_metadata["QC_ACC_RAD"].get("units") == "m"
     # setup pages
     setup = q.setup_complete()
     assert all(setup.values()), f"setup required: {[k for k, v in setup.items() if not v]}"
