@@ -166,8 +166,13 @@ class QGC:
         self.plans: dict[int, list] = {}
         self._ftp_seq = 0  # FTPManager::_expectedIncomingSeqNumber (kept across operations)
         self.log: list[str] = []  # the steps, for the report of a failure
+        self._t0 = time.monotonic()
 
     # ---- the link ---------------------------------------------------------------------
+    def note(self, text: str) -> None:
+        """A step, with the wall-clock seconds since this station started."""
+        self.log.append(f"{time.monotonic() - self._t0:6.2f} {text}")
+
     def close(self):
         self.sock.close()
 
@@ -307,7 +312,7 @@ class QGC:
                         m.get_srcComponent() == self.compid:
                     if m.result == C.MAV_RESULT_IN_PROGRESS:
                         continue
-                    self.log.append(f"{name}: {C.enums['MAV_RESULT'][m.result].name}")
+                    self.note(f"{name}: {C.enums['MAV_RESULT'][m.result].name}")
                     return m.result
         raise QGCError(f"Vehicle did not respond to command: {name}")
 
@@ -360,7 +365,7 @@ class QGC:
                                    "has no guided actions)")
                 self.sysid, self.compid = m.get_srcSystem(), m.get_srcComponent()
                 self.tm.base_mode, self.tm.custom_mode = m.base_mode, m.custom_mode
-        self.log.append(f"vehicle {self.sysid}/{self.compid}")
+        self.note(f"vehicle {self.sysid}/{self.compid}")
         self.request_autopilot_version()
         self.request_protocol_version()
         self.request_standard_modes()
@@ -382,7 +387,7 @@ class QGC:
         version = ((v >> 24) & 0xFF, (v >> 16) & 0xFF, (v >> 8) & 0xFF)
         if v == 0 or version < PX4_MIN_VERSION:
             raise QGCError(f"PX4 version {version}: QGC warns it supports 1.4.1 and above")
-        self.log.append(f"AUTOPILOT_VERSION {version} capabilities {m.capabilities:#x}")
+        self.note(f"AUTOPILOT_VERSION {version} capabilities {m.capabilities:#x}")
 
     def request_protocol_version(self) -> None:
         """_stateRequestProtocolVersion: without it QGC falls back to MAVLink 1."""
@@ -483,7 +488,7 @@ class QGC:
         path, comp = uri[len("mftp://"):], self.compid
         if path.startswith("[;comp="):
             comp, path = int(path[7:path.index("]")]), path[path.index("]") + 1:]
-        self.log.append(f"FTP {path}")
+        self.note(f"FTP {path}")
         # OpenFileRO: a timeout fails the download (no retry)
         self._ftp_send(comp, FTP_OPEN_RO, size=len(path.encode()), data=path.encode())
         end = time.monotonic() + FTP_ACK_TIMEOUT_S
@@ -713,7 +718,7 @@ class QGC:
         if len(self.params) != self.param_count:
             raise QGCError(f"{len(self.params)} parameter names for {self.param_count} "
                            "indices")
-        self.log.append(f"{self.param_count} parameters")
+        self.note(f"{self.param_count} parameters")
 
     def param(self, name: str) -> float:
         """ParameterManager::getParameter: a missing one is reported (an error here)."""
@@ -798,7 +803,7 @@ class QGC:
             if allowed is not None and it.command not in allowed:
                 raise QGCError(f"{label} load: Unsupported command {it.command}")
         self.plans[mission_type] = plan
-        self.log.append(f"{label}: {len(items)} items")
+        self.note(f"{label}: {len(items)} items")
         return plan
 
     def plan_write(self, mission_type: int, items: list[dict]) -> None:
@@ -847,7 +852,7 @@ class QGC:
                 1, *it["params"][:4], _e7(it["params"][4]), _e7(it["params"][5]),
                 it["params"][6], mission_type))
             deadline = time.monotonic() + PLAN_ACK_TIMEOUT_S
-        self.log.append(f"uploaded {n} items")
+        self.note(f"uploaded {n} items")
 
     # ---- what the UI shows -----------------------------------------------------------
     def setup_complete(self) -> dict[str, bool]:
@@ -922,7 +927,7 @@ class QGC:
             while self.flight_mode != name and time.monotonic() < end:
                 self.next(min(end, time.monotonic() + 0.1))
             if self.flight_mode == name:
-                self.log.append(f"mode {name}")
+                self.note(f"mode {name}")
                 return
         raise QGCError(f"Vehicle not changing to {name} flight mode (it shows "
                        f"{self.flight_mode})")

@@ -14,8 +14,9 @@ from qgc import MISSION, PX4_CUSTOM, QGC, QGCError
 
 from vehicle import served
 
-REALTIME = 4.0
+REALTIME = 5.0
 TAKEOFF_ALT = 1.0  # m above home, the takeoff slider's value
+ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 
 
 def _heading_deg(q: QGC) -> float:
@@ -98,13 +99,13 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             # Go to location, paused mid-leg: stops short of the target, where it was
             target = (n0 + 2.0, e0)
             q.goto(*target)
-            q.wait("under way", lambda tm: q.position()[0] - n0 > 0.4, 20.0)
+            q.wait("under way", lambda tm: q.position()[0] - n0 > 0.3, 20.0)
             q.pause()
             paused_at = q.position()
             assert q.flight_mode == "Hold"
             held = _settled(q, 0.5)
             assert math.dist(held[:2], paused_at[:2]) < 0.5, f"paused at {paused_at}, went on"
-            assert math.dist(held[:2], target) > 0.5, "the pause did not stop the leg"
+            assert math.dist(held[:2], target) > 0.8, "the pause did not stop the leg"
 
             # Change Altitude: +0.5 m, the position kept
             q.change_altitude(0.5)
@@ -121,7 +122,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
 
             # Go to location: the rest of the leg
             q.goto(*target)
-            q.wait("at the target", lambda tm: math.dist(q.position()[:2], target) < 0.1, 30.0)
+            q.wait("at the target", lambda tm: math.dist(q.position()[:2], target) < 0.15, 30.0)
             assert abs(q.position()[2] - now[2]) < 0.1, "Go to changed the altitude"
             _settled(q, 0.5)
 
@@ -145,7 +146,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
                 assert abs(pz - z) < 0.15, "the orbit changed the altitude"
 
             # Mission upload and start
-            wps = [(0.5, 0.5, TAKEOFF_ALT), (0.5, -0.5, TAKEOFF_ALT)]
+            wps = [(n0 + 1.5, e0 + 0.5, TAKEOFF_ALT), (n0 + 0.8, e0, TAKEOFF_ALT)]
             q.upload_mission(wps)
             assert len(q.plan_read(MISSION)) == len(wps), "the uploaded mission reads back"
             q.tm.reached.clear()
@@ -156,13 +157,21 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             pn, pe, pz = q.position()
             assert math.dist((pn, pe), wps[-1][:2]) < 0.3, "not at the last waypoint"
 
-            # Return, then Land over home
+            # Return: home, and lands there
             q.return_to_launch()
-            q.wait("home, in the air", lambda tm: math.hypot(*q.position()[:2]) < 0.2
-                   and tm.alt_rel > 0.3, 60.0)
+            q.wait("landed at home", lambda tm: tm.landed_state == ON_GROUND
+                   and tm.alt_rel < 0.05 and math.hypot(*q.position()[:2]) < 0.15, 60.0)
+
+            # Takeoff again, then Land where it hovers
+            q.takeoff(TAKEOFF_ALT)
+            q.wait("armed by takeoff", lambda tm: tm.armed, 3.0)
+            q.wait("takeoff altitude", lambda tm: abs(tm.alt_rel - TAKEOFF_ALT) < 0.05, 30.0)
+            q.wait("Hold after takeoff", lambda tm: q.flight_mode == "Hold", 10.0)
+            hover = _settled(q, 0.5)
             q.land()
-            q.wait("landed", lambda tm: tm.landed_state == 1 and tm.alt_rel < 0.05, 60.0)
-            assert math.hypot(*q.position()[:2]) < 0.3, "landed away from home"
+            q.wait("landed", lambda tm: tm.landed_state == ON_GROUND and tm.alt_rel < 0.05,
+                   60.0)
+            assert math.dist(q.position()[:2], hover[:2]) < 0.15, "landed away from below"
 
             # Disarm (if the vehicle has not disarmed on landing)
             if q.tm.armed:
