@@ -86,6 +86,13 @@ FENCE_COMMANDS = {C.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
                   C.MAV_CMD_NAV_FENCE_RETURN_POINT}
 # ComponentInformationManager / CompInfo: COMP_METADATA_TYPE
 COMP_METADATA_TYPE_GENERAL, COMP_METADATA_TYPE_PARAMETER = 0, 1
+COMP_METADATA_TYPE_EVENTS, COMP_METADATA_TYPE_ACTUATORS = 4, 5
+# FactMetaData::stringToType: the metadata's types; and the PARAM_VALUE type of each
+FACT_TYPES = {"Uint8": C.MAV_PARAM_TYPE_UINT8, "Int8": C.MAV_PARAM_TYPE_INT8,
+              "Uint16": C.MAV_PARAM_TYPE_UINT16, "Int16": C.MAV_PARAM_TYPE_INT16,
+              "Uint32": C.MAV_PARAM_TYPE_UINT32, "Int32": C.MAV_PARAM_TYPE_INT32,
+              "Uint64": C.MAV_PARAM_TYPE_UINT64, "Int64": C.MAV_PARAM_TYPE_INT64,
+              "Float": C.MAV_PARAM_TYPE_REAL32, "Double": C.MAV_PARAM_TYPE_REAL64}
 MSG_ID_PROTOCOL_VERSION, MSG_ID_COMPONENT_INFORMATION, MSG_ID_COMPONENT_METADATA = 300, 395, 397
 # PX4FirmwarePlugin.cc: _modeEnumToString (PX4's custom mode: main << 16 | sub << 24)
 PX4_MODES = {(1, 0): "Manual", (2, 0): "Altitude", (3, 0): "Position", (3, 1): "Orbit",
@@ -446,8 +453,19 @@ class QGC:
         params = self._json(uri, self.ftp_download(uri))
         if params.get("version") != 1 or not isinstance(params.get("parameters"), list):
             raise QGCError("parameter metadata: version 1 and parameters required")
-        self.param_metadata = {p["name"]: p for p in params["parameters"]
-                               if isinstance(p, dict) and "name" in p}
+        # CompInfoParam::setJson -> FactMetaData::createFromJsonObject: name and type
+        # required, the type one of FactMetaData's
+        for p in params["parameters"]:
+            if not isinstance(p, dict) or "name" not in p or p.get("type") not in FACT_TYPES:
+                raise QGCError(f"parameter metadata: entry without a name or a known type: "
+                               f"{str(p)[:80]}")
+        self.param_metadata = {p["name"]: p for p in params["parameters"]}
+        # the other types the general metadata lists, in ComponentInformationManager's
+        # order (events, actuators): downloaded too
+        for t in (COMP_METADATA_TYPE_EVENTS, COMP_METADATA_TYPE_ACTUATORS):
+            if t in types:
+                uri = types[t]["uri"]
+                self._json(uri, self.ftp_download(uri))
 
     @staticmethod
     def _json(uri: str, data: bytes):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 
-from qgc import MISSION, PX4_CUSTOM, QGC, QGCError
+from qgc import FACT_TYPES, MISSION, PX4_CUSTOM, QGC, QGCError
 
 from vehicle import served
 
@@ -61,6 +61,10 @@ def _connected(q: QGC) -> None:
         assert meta.get("units", "x"), f"{name}: empty units"
         assert meta["min"] <= q.params[name][0] <= meta["max"], f"{name} out of its range"
         assert meta["min"] <= meta["default"] <= meta["max"], f"{name}: default out of range"
+    for name, (_value, mav_type, _index) in q.params.items():  # the fact's type is the wire's
+        meta = q.param_metadata.get(name)
+        if meta is not None:
+            assert FACT_TYPES[meta["type"]] == mav_type, f"{name}: {meta['type']} in metadata"
     assert q.param_metadata["QC_MIS_SPEED"].get("units") == "m/s"
     assert q.param_metadata["QC_ACC_RAD"].get("units") == "m"
     # setup pages
