@@ -108,6 +108,9 @@ FTP_ERR_EOF = 6
 FTP_HEADER = struct.Struct("<HBBBBBxI")  # seq, session, opcode, size, req_opcode, burst, offset
 FTP_DATA = 239
 EARTH_R = 6378137.0
+#: A bound of each transfer as a whole (this station's, far past QGroundControl's own
+#: timeouts, which a vehicle answering wrongly for ever could otherwise keep renewing)
+OPERATION_BOUND_S = 60.0
 
 
 class QGCError(AssertionError):
@@ -535,7 +538,9 @@ class QGC:
 
         burst(True)
         end = time.monotonic() + FTP_ACK_TIMEOUT_S
+        bound = time.monotonic() + OPERATION_BOUND_S
         while True:
+            _within(bound, f"FTP {path}")
             r = self._ftp_reply(end)
             if r is None:
                 retries += 1
@@ -576,12 +581,14 @@ class QGC:
                 raise QGCError(f"FTP {path}: burst read refused ({_nak(r)})")
         # _fillMissingBlocks: ReadFile for each hole
         while missing:
+            _within(bound, f"FTP {path}")
             offset, count = missing[0]
             n = min(FTP_DATA, count)
             retries = 0
             self._ftp_send(comp, FTP_READ, session, offset, n)
             end = time.monotonic() + FTP_ACK_TIMEOUT_S
             while True:
+                _within(bound, f"FTP {path}")
                 r = self._ftp_reply(end)
                 if r is None or (r["req"] == FTP_READ and r["seq"] == self._ftp_seq
                                  and r["session"] == session and r["opcode"] == FTP_ACK
@@ -665,13 +672,15 @@ class QGC:
         def complete() -> bool:
             return all(not w for w in waiting.values()) and self.compid in values
 
-        end = time.monotonic() + 120.0  # a bound of the whole load, far past QGC's own
+        end = time.monotonic() + 2 * OPERATION_BOUND_S  # the whole load, far past QGC's
         while True:
             timers = [t for t in (initial_deadline if initial_active else None,
                                   waiting_deadline, end) if t is not None]
             timers += [r[0] for r in reads.values()]
             m = self.next(min(timers))
             now = time.monotonic()
+            if now >= end:
+                raise QGCError("parameters: the load did not end")
             if m is not None and m.get_type() == "PARAM_VALUE":
                 name = m.param_id.rstrip("\x00") if isinstance(m.param_id, str) else \
                     m.param_id.decode(errors="replace").rstrip("\x00")
@@ -725,8 +734,6 @@ class QGC:
                     break
                 if requested:
                     waiting_deadline = now + PARAM_WAITING_TIMEOUT_S
-            if now >= end:
-                raise QGCError("parameters: the load did not end")
         if failed:
             raise QGCError(f"QGC was unable to retrieve the full set of parameters from "
                            f"vehicle {self.sysid}: indices {failed[:10]} given up after "
@@ -778,7 +785,9 @@ class QGC:
                                                     C.MAV_MISSION_ACCEPTED, mission_type))
 
         deadline = request_list()
+        bound = time.monotonic() + OPERATION_BOUND_S
         while True:
+            _within(bound, f"{label} load")
             m = self.next(deadline)
             if m is None:
                 if retry > PLAN_MAX_RETRY:
@@ -837,7 +846,9 @@ class QGC:
             return time.monotonic() + PLAN_ACK_TIMEOUT_S
 
         deadline = count()
+        bound = time.monotonic() + OPERATION_BOUND_S
         while True:
+            _within(bound, "mission upload")
             m = self.next(deadline)
             if m is None:
                 if not to_write:
@@ -1053,6 +1064,11 @@ class QGC:
     def land(self) -> None:
         """PX4FirmwarePlugin::guidedModeLand: mode Land."""
         self.set_flight_mode("Land")
+
+
+def _within(bound: float, what: str) -> None:
+    if time.monotonic() > bound:
+        raise QGCError(f"{what}: not over after {OPERATION_BOUND_S:g} s")
 
 
 def _source(m) -> tuple[int, int]:
