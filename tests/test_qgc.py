@@ -65,8 +65,8 @@ def _connected(q: QGC) -> None:
         meta = q.param_metadata.get(name)
         if meta is not None:
             assert FACT_TYPES[meta["type"]] == mav_type, f"{name}: {meta['type']} in metadata"
-    assert q.param_metadata["QC_MIS_SPEED"].get("units") == "m/s"
-    assert q.param_metadata["QC_ACC_RAD"].get("units") == "m"
+    assert q.param_metadata["QC_MIS_SPEED"].get("units") == "m/s", "QC_MIS_SPEED units"
+    assert q.param_metadata["QC_ACC_RAD"].get("units") == "m", "QC_ACC_RAD units"
     # setup pages
     setup = q.setup_complete()
     assert all(setup.values()), f"setup required: {[k for k, v in setup.items() if not v]}"
