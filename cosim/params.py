@@ -13,6 +13,7 @@ inequalities (42), (47), (54)); a rejected set keeps the value and says why.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
@@ -39,6 +40,23 @@ class ParamSpec:
     max: float
     description: str
     choices: tuple[int, ...] | None = None  # the values an enumerated INT32 may take
+    #: SI, as ground stations spell them ("m", "m/s", "s"); unless given: UNITS, else
+    #: what the description states in brackets ("Takeoff altitude [m]"), else none
+    units: str = ""
+
+    def __post_init__(self):
+        if not self.units:
+            stated = re.search(r"\[([^\]]+)\]", self.description)
+            units = UNITS.get(self.name) or (stated[1] if stated else "")
+            object.__setattr__(self, "units", units)
+
+
+#: The units of parameters whose description states none: a gain of (25) or (26) in 1/s
+#: or 1/s^2 (r1 and tau~psi are accelerations); "norm", a fraction of 1 (shown in percent).
+UNITS = {
+    "QC_A_Z1": "1/s", "QC_A_Z2": "1/s^2", "QC_A_PSI1": "1/s", "QC_A_PSI2": "1/s^2",
+    "BAT_LOW_THR": "norm", "BAT_CRIT_THR": "norm", "BAT_EMERGEN_THR": "norm",
+}
 
 
 def _gain(name, default, desc, lo=1e-6, hi=1e3):
@@ -193,4 +211,5 @@ class ParamStore:
         return {key: self.values[name] for name, key in GAIN_KEYS.items()}
 
 
-__all__ = ["GAIN_KEYS", "INT32", "REAL32", "ParamSpec", "ParamStore", "ParamType", "specs"]
+__all__ = ["GAIN_KEYS", "INT32", "REAL32", "UNITS", "ParamSpec", "ParamStore", "ParamType",
+           "specs"]
