@@ -24,7 +24,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)
+                | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 LANDED = {LandedState.ON_GROUND: mavlink.MAV_LANDED_STATE_ON_GROUND,
           LandedState.TAKEOFF: mavlink.MAV_LANDED_STATE_TAKEOFF,
           LandedState.IN_AIR: mavlink.MAV_LANDED_STATE_IN_AIR,
@@ -57,6 +59,7 @@ class Snapshot:
     landed: int = mavlink.MAV_LANDED_STATE_ON_GROUND
     mission_seq: int = 0
     home: tuple = (0.0, 0.0, 0.0)  # the vehicle's home, paper's frame
+    battery: float | None = None  # the vehicle's battery left (None: no vehicle)
 
 
 #: The registry: name -> default interval [s] (0: only on request), name -> builder
@@ -107,10 +110,11 @@ class Telemetry:
         o = dict(zip(plant.OUTPUTS, plant.outputs, strict=True))
         c = dict(zip(controller.OUTPUTS, controller.outputs, strict=True))
         sat = [int(c.get(f"sat{i}_{a}", 0)) for a in ("theta", "phi") for i in range(1, 5)]
+        battery = None
         if vehicle is not None:
             mode, armed, seq, home = vehicle.mode, vehicle.armed, vehicle.mission_current, \
                 vehicle.home
-            landed = LANDED[vehicle.landed]
+            landed, battery = LANDED[vehicle.landed], vehicle.battery
         else:
             mode, armed, seq, home = FlightMode.HOLD, getattr(controller, "armed", True), 0, \
                 (0.0, 0.0, 0.0)
@@ -119,7 +123,7 @@ class Telemetry:
             t, o["x"], o["y"], o["z"], o["psi"], o["theta"], o["phi"], o["vx"], o["vy"],
             o["vz"], o["p"], o["q"], o["r"], (o["w1"], o["w2"], o["w3"], o["w4"]), o["u"],
             sum(v << i for i, v in enumerate(sat[:4])), sum(v << i for i, v in enumerate(sat[4:])),
-            mode, armed, landed, seq, home)
+            mode, armed, landed, seq, home, battery)
 
     def heartbeat(self):
         s = self.snapshot
@@ -136,9 +140,11 @@ class Telemetry:
         return frames.global_from_ned(self.origin, *frames.ned_from_paper(*s.home))
 
     def battery(self) -> tuple[float, int]:
-        """A simulated 3S battery draining with time in the air (10 minutes to empty)."""
+        """A simulated 3S battery: the vehicle's (QC_BAT_FLT_T), or, without a vehicle,
+        draining with time (10 minutes to empty armed)."""
         s = self.snapshot
-        remaining = max(0.0, 1.0 - s.t / 600.0) if s.armed else max(0.0, 1.0 - s.t / 6000.0)
+        remaining = s.battery if s.battery is not None else \
+            max(0.0, 1.0 - s.t / 600.0) if s.armed else max(0.0, 1.0 - s.t / 6000.0)
         return 10.5 + 2.1 * remaining, int(round(100 * remaining))
 
 
@@ -300,6 +306,19 @@ def _protocol_version(tm, s):
 @stream("CURRENT_MODE", 2.0)
 def _current_mode(tm, s):
     return [modes.current_mode(s.mode)]
+
+
+def event_messages(e) -> list:
+    """The messages of a vehicle's event (other than a text): MISSION_ITEM_REACHED,
+    MISSION_CURRENT, and CURRENT_MODE when the mode changes (MAVLink asks for it on every
+    change and at a low rate: the CURRENT_MODE stream's 0.5 Hz)."""
+    if e.kind == "reached":
+        return [mavlink.MAVLink_mission_item_reached_message(e.seq)]
+    if e.kind == "current":
+        return [mavlink.MAVLink_mission_current_message(e.seq)]
+    if e.kind == "mode":
+        return [modes.current_mode(FlightMode(e.text))]
+    return []
 
 
 STREAM_IDS = {getattr(mavlink, f"MAVLINK_MSG_ID_{n}", None): n for n in STREAMS}
