@@ -14,7 +14,7 @@ from qgc import FACT_TYPES, MISSION, PX4_CUSTOM, QGC, QGCError
 
 from vehicle import served
 
-REALTIME = 5.0
+REALTIME = 6.0
 TAKEOFF_ALT = 1.0  # m above home, the takeoff slider's value
 ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 
@@ -98,37 +98,37 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             q.wait("takeoff altitude", lambda tm: abs(tm.alt_rel - TAKEOFF_ALT) < 0.05, 30.0)
             q.wait("Hold after takeoff", lambda tm: q.flight_mode == "Hold", 10.0)
             q.wait("Flying", lambda tm: q.main_status() == "Flying", 3.0)
-            n0, e0, _ = _settled(q, 0.5)
+            n0, e0, _ = _settled(q, 0.3)
 
             # Go to location, paused mid-leg: stops short of the target, where it was
-            target = (n0 + 2.0, e0)
+            target = (n0 + 2.5, e0)
             q.goto(*target)
             q.wait("under way", lambda tm: q.position()[0] - n0 > 0.3, 20.0)
             q.pause()
             paused_at = q.position()
             assert q.flight_mode == "Hold"
-            held = _settled(q, 0.5)
+            held = _settled(q, 0.3)
             assert math.dist(held[:2], paused_at[:2]) < 0.5, f"paused at {paused_at}, went on"
             assert math.dist(held[:2], target) > 0.8, "the pause did not stop the leg"
 
             # Change Altitude: +0.5 m, the position kept
             q.change_altitude(0.5)
             q.wait("new altitude", lambda tm: abs(tm.alt_rel - (held[2] + 0.5)) < 0.05, 20.0)
-            now = _settled(q, 0.5)
+            now = _settled(q, 0.3)
             assert math.dist(now[:2], held[:2]) < 0.1, "Change Altitude moved the vehicle"
 
             # Change Heading: towards a point east of the vehicle (90 deg), the rest kept
             assert _angle_diff(_heading_deg(q), 90.0) > 30.0
             q.change_heading(now[0], now[1] + 5.0)
             q.wait("heading east", lambda tm: _angle_diff(_heading_deg(q), 90.0) < 5.0, 20.0)
-            after = _settled(q, 0.5)
+            after = _settled(q, 0.3)
             assert math.dist(after, now) < 0.1, "Change Heading moved the vehicle"
 
             # Go to location: the rest of the leg
             q.goto(*target)
             q.wait("at the target", lambda tm: math.dist(q.position()[:2], target) < 0.15, 30.0)
             assert abs(q.position()[2] - now[2]) < 0.1, "Go to changed the altitude"
-            _settled(q, 0.5)
+            _settled(q, 0.3)
 
             # Orbit: radius 1 m about a centre 1 m east
             n, e, z = q.position()
@@ -158,8 +158,9 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             q.wait("Mission mode", lambda tm: q.flight_mode == "Mission", 3.0)
             q.wait("both items reached", lambda tm: tm.reached[-1:] == [len(wps) - 1], 60.0)
             assert q.tm.reached[:len(wps)] == list(range(len(wps))), q.tm.reached
-            pn, pe, pz = q.position()
-            assert math.dist((pn, pe), wps[-1][:2]) < 0.3, "not at the last waypoint"
+            q.wait("at the last waypoint", lambda tm: math.dist(q.position()[:2], wps[-1][:2])
+                   < 0.15 and abs(tm.alt_rel - wps[-1][2]) < 0.1, 10.0)
+            assert q.flight_mode in ("Mission", "Hold")
 
             # Return: home, and lands there
             q.return_to_launch()
@@ -171,7 +172,7 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             q.wait("armed by takeoff", lambda tm: tm.armed, 3.0)
             q.wait("takeoff altitude", lambda tm: abs(tm.alt_rel - TAKEOFF_ALT) < 0.05, 30.0)
             q.wait("Hold after takeoff", lambda tm: q.flight_mode == "Hold", 10.0)
-            hover = _settled(q, 0.5)
+            hover = _settled(q, 0.3)
             q.land()
             q.wait("landed", lambda tm: tm.landed_state == ON_GROUND and tm.alt_rel < 0.05,
                    60.0)
