@@ -460,6 +460,15 @@ class VehicleUnit:
         return self._ref
 
     @property
+    def orbit(self) -> tuple[float, float, float, float, bool] | None:
+        """The circle flown in orbit mode: centre x, y, z [m], radius [m], clockwise seen
+        from above; None in any other mode."""
+        if self.mode is not FlightMode.ORBIT or self._orbit is None:
+            return None
+        cx, cy, cz, r, w, _ = self._orbit
+        return cx, cy, cz, r, w < 0  # the paper's z is up: a negative rate is clockwise
+
+    @property
     def reference(self) -> tuple:
         """The reference now: (x, y, z, psi, vx, vy, vz)."""
         return tuple(self.outputs[0:7])

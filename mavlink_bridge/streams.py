@@ -60,6 +60,7 @@ class Snapshot:
     mission_seq: int = 0
     home: tuple = (0.0, 0.0, 0.0)  # the vehicle's home, paper's frame
     battery: float | None = None  # the vehicle's battery left (None: no vehicle)
+    orbit: tuple | None = None  # the vehicle's circle in orbit mode (Vehicle.orbit)
 
 
 #: The registry: name -> default interval [s] (0: only on request), name -> builder
@@ -114,16 +115,17 @@ class Telemetry:
         if vehicle is not None:
             mode, armed, seq, home = vehicle.mode, vehicle.armed, vehicle.mission_current, \
                 vehicle.home
-            landed, battery = LANDED[vehicle.landed], vehicle.battery
+            landed, battery, orbit = LANDED[vehicle.landed], vehicle.battery, vehicle.orbit
         else:
             mode, armed, seq, home = FlightMode.HOLD, getattr(controller, "armed", True), 0, \
                 (0.0, 0.0, 0.0)
             landed = LANDED[LandedState.IN_AIR if o["z"] > 0.01 else LandedState.ON_GROUND]
+            orbit = None
         self.snapshot = Snapshot(
             t, o["x"], o["y"], o["z"], o["psi"], o["theta"], o["phi"], o["vx"], o["vy"],
             o["vz"], o["p"], o["q"], o["r"], (o["w1"], o["w2"], o["w3"], o["w4"]), o["u"],
             sum(v << i for i, v in enumerate(sat[:4])), sum(v << i for i, v in enumerate(sat[4:])),
-            mode, armed, landed, seq, home, battery)
+            mode, armed, landed, seq, home, battery, orbit)
 
     def heartbeat(self):
         s = self.snapshot
@@ -207,6 +209,20 @@ def _home(tm, s):
     return [mavlink.MAVLink_home_position_message(
         frames.degE7(lat), frames.degE7(lon), frames.mm(alt), 0.0, 0.0, 0.0,
         [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)]
+
+
+@stream("ORBIT_EXECUTION_STATUS", 0.5)
+def _orbit_status(tm, s):
+    """While orbiting (as PX4 sends it, and QGroundControl draws the circle from it): the
+    centre in MAV_FRAME_GLOBAL (lat, lon degE7, altitude AMSL), the radius positive for
+    clockwise."""
+    if s.orbit is None:
+        return []
+    cx, cy, cz, r, clockwise = s.orbit
+    lat, lon, alt = frames.global_from_ned(tm.origin, *frames.ned_from_paper(cx, cy, cz))
+    return [mavlink.MAVLink_orbit_execution_status_message(
+        int(time.time() * 1e6), r if clockwise else -r, mavlink.MAV_FRAME_GLOBAL,
+        frames.degE7(lat), frames.degE7(lon), alt)]
 
 
 @stream("EXTENDED_SYS_STATE", 1.0)

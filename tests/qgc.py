@@ -135,6 +135,9 @@ class Telemetry:
     sys_status: object = None
     reached: list = field(default_factory=list)
     mission_current: int | None = None
+    #: Vehicle::_handleOrbitExecutionStatus: the orbit circle on the map (centre lat, lon,
+    #: |radius|, clockwise when the radius is positive) and "orbit active"
+    orbit: tuple | None = None
 
     @property
     def armed(self) -> bool:
@@ -246,6 +249,8 @@ class QGC:
             tm.reached.append(m.seq)
         elif t == "MISSION_CURRENT":
             tm.mission_current = m.seq
+        elif t == "ORBIT_EXECUTION_STATUS":
+            tm.orbit = (m.x / 1e7, m.y / 1e7, abs(m.radius), m.radius > 0)
         elif t == "STATUSTEXT":
             text = m.text.rstrip("\x00") if isinstance(m.text, str) else m.text.decode(
                 errors="replace").rstrip("\x00")

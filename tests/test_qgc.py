@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import time
 
+import pytest
 from qgc import FACT_TYPES, MISSION, PX4_CUSTOM, QGC, QGCError
 
 from vehicle import served
@@ -135,6 +136,11 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             centre, radius = (n, e + 1.0), 1.0
             q.orbit(*centre, radius)
             q.wait("Orbit mode", lambda tm: q.flight_mode == "Orbit", 3.0)
+            # the orbit circle QGroundControl draws (and "orbit active"): the one commanded
+            shown = q.wait("the orbit circle (ORBIT_EXECUTION_STATUS)",
+                           lambda tm: tm.orbit, 3.0)
+            assert math.dist(q.north_east(*shown[:2]), centre) < 0.05, shown
+            assert shown[2:] == (pytest.approx(radius), radius > 0), shown
             start = math.atan2(n - centre[0], e - centre[1])
             swept, last = 0.0, start
             end = time.monotonic() + 30.0

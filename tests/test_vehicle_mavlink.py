@@ -282,6 +282,12 @@ def test_orbit_set_home_and_return_over_mavlink_in_process():
         assert v.bridge.telemetry.heartbeat().custom_mode == (3 << 16) | (1 << 24)
         cx, cy, cz, r, w, _ = v.bridge.vehicle._orbit
         assert (cx, cy, r, w) == pytest.approx((0.6, 0.0, 0.3, -0.2 / 0.3), abs=0.02)
+        # ORBIT_EXECUTION_STATUS (QGroundControl draws the circle from it): the centre
+        # and radius commanded, positive for clockwise (DO_ORBIT's positive velocity)
+        status, = v.bridge.telemetry.messages("ORBIT_EXECUTION_STATUS")
+        assert status.frame == C.MAV_FRAME_GLOBAL and status.radius == pytest.approx(0.3)
+        assert (status.x, status.y) == (frames.degE7(lat), frames.degE7(lon))
+        assert status.z == pytest.approx(home[2] + cz, abs=1e-6)
         lat, lon, _ = frames.global_from_ned(home, -0.3, 0.4, 0.0)
         sent = v.step(cmd_int(C.MAV_CMD_DO_SET_HOME, lat, lon, home[2]))
         assert acks(sent, C.MAV_CMD_DO_SET_HOME) == [C.MAV_RESULT_ACCEPTED]
@@ -291,6 +297,7 @@ def test_orbit_set_home_and_return_over_mavlink_in_process():
         s = v.bridge.snapshot
         assert not v.bridge.armed and s.z == 0.0
         assert math.dist((s.x, s.y), (-0.3, -0.4)) < 0.05
+        assert v.bridge.telemetry.messages("ORBIT_EXECUTION_STATUS") == []  # not orbiting
     finally:
         v.close()
 
