@@ -69,6 +69,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+from pymavlink.dialects.v20 import development  # noqa: E402 (a superset of common)
 
 from quadcosim.cosim.master import Observer  # noqa: E402
 from quadcosim.cosim.scenario import load  # noqa: E402
@@ -234,7 +235,7 @@ def ground_station(port: int, seconds: float, rate: float = 0.0, kind: str | Non
     flood.close()
     rates = {}
     for msgid, (n, first, last) in st.arrivals.items():
-        cls = mavlink.mavlink_map.get(msgid)
+        cls = development.mavlink_map.get(msgid)  # common's and CURRENT_MODE
         name = cls.msgname if cls is not None else str(msgid)
         per = PER_EMISSION.get(name, 1)  # first to last spans (n - per) messages
         rates[name] = (n - per) / (last - first) if n > per and last > first else \
@@ -414,8 +415,13 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+#: streams sent only in some state, not in a hover
+ONLY_WHEN = {"ORBIT_EXECUTION_STATUS": "orbiting"}
+
+
 def requested_rates(attitude_hz: float | None) -> dict[str, float]:
-    req = {name: PER_EMISSION.get(name, 1) / iv for name, iv in STREAMS.items() if iv > 0}
+    req = {name: PER_EMISSION.get(name, 1) / iv for name, iv in STREAMS.items()
+           if iv > 0 and name not in ONLY_WHEN}
     req["HEARTBEAT"] = 1.0
     if attitude_hz:
         req["ATTITUDE"] = attitude_hz
