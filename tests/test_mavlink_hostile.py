@@ -157,9 +157,16 @@ def assert_sane(b: MavlinkBridge):
 
 
 def assert_answers(v: SteppedVehicle):
-    """A parameter read and a command are answered at the next point."""
-    sent = v.step(pack(mavlink.MAVLink_param_request_read_message(1, 1, b"SYS_AUTOSTART", -1)),
-                  pack(cmd(512, 148)))
+    """A parameter read and a command are answered at the next point (the read once the
+    source's budget of read answers allows it: see below)."""
+    read = pack(mavlink.MAVLink_param_request_read_message(1, 1, b"SYS_AUTOSTART", -1))
+    limited = v.bridge.counters["read_limited"]
+    sent = v.step(read, pack(cmd(512, 148)))
+    if not of_type(sent, "PARAM_VALUE") and v.bridge.counters["read_limited"] > limited:
+        # the budget was spent to its last answers by the examples' parameter lists
+        # without being exceeded by them: the read is answered once it has refilled
+        time.sleep(READ_ANSWERS_BURST / READ_ANSWERS_PER_S_PER_SOURCE + 0.05)
+        sent += v.step(read)
     assert [m.param_id for m in of_type(sent, "PARAM_VALUE")] == ["SYS_AUTOSTART"], sent
     assert [m.result for m in acks(sent, 512)] == [mavlink.MAV_RESULT_ACCEPTED], sent
 
