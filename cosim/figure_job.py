@@ -32,13 +32,18 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
-#: the columns sent to the child: what figures 4 and 5 plot (plots.REQUIRED_COLUMNS and
-#: the saturation flags of fig. 5)
-COLUMNS: tuple[str, ...] = (
-    "time", "x", "y", "z", "psi", "theta", "phi", "x_ref", "y_ref", "z_ref", "psi_ref",
-    "u", "tau_psi", "tau_theta", "tau_phi", "w1", "w2", "w3", "w4",
-    *(f"sat{i}_{a}" for a in ("theta", "phi") for i in range(1, 5)),
+#: the columns figures 4 and 5 need (plots.REQUIRED_COLUMNS; defined here, where the
+#: parent reads it before it has imported numpy)
+REQUIRED_COLUMNS: tuple[str, ...] = (
+    "time",
+    "x", "y", "z", "psi", "theta", "phi",
+    "x_ref", "y_ref", "z_ref", "psi_ref",
+    "u", "tau_psi", "tau_theta", "tau_phi",
+    "w1", "w2", "w3", "w4",
 )
+#: the columns sent to the child: those, and the saturation flags of fig. 5
+COLUMNS: tuple[str, ...] = (
+    *REQUIRED_COLUMNS, *(f"sat{i}_{a}" for a in ("theta", "phi") for i in range(1, 5)))
 #: the longest wait for the child's answer once it has the data [s]
 TIMEOUT = 300.0
 

@@ -25,16 +25,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .figure_job import REQUIRED_COLUMNS  # the columns plotted
+
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
-
-REQUIRED_COLUMNS: tuple[str, ...] = (
-    "time",
-    "x", "y", "z", "psi", "theta", "phi",
-    "x_ref", "y_ref", "z_ref", "psi_ref",
-    "u", "tau_psi", "tau_theta", "tau_phi",
-    "w1", "w2", "w3", "w4",
-)
 
 #: figure sizes [in] and resolution [dpi]: figure 4 is 800 x 1000 px, figure 5 800 x 800 px
 FIG4_SIZE = (8.0, 10.0)
