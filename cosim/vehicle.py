@@ -642,18 +642,11 @@ class VehicleUnit:
             mode = FlightMode(mode)
         except ValueError:
             return denied(f"Unknown mode {mode!r}")
-        if mode is FlightMode.MISSION:
-            return self._cmd_mission()
-        if mode is FlightMode.TAKEOFF:
-            return self._cmd_takeoff()
-        if mode is FlightMode.LAND:
-            return self._cmd_land()
-        if mode is FlightMode.RTL:
-            return self._cmd_rtl()
-        if mode is FlightMode.HOLD:
-            return self._cmd_hold()
-        if mode is FlightMode.ORBIT:
-            return self._cmd_orbit()
+        command = {FlightMode.MISSION: self._cmd_mission, FlightMode.TAKEOFF: self._cmd_takeoff,
+                   FlightMode.LAND: self._cmd_land, FlightMode.RTL: self._cmd_rtl,
+                   FlightMode.HOLD: self._cmd_hold, FlightMode.ORBIT: self._cmd_orbit}.get(mode)
+        if command is not None:  # a mode that starts a task: that task's command
+            return command()
         self._set_mode(mode)
         return OK
 
