@@ -288,6 +288,16 @@ def _bm(xs, *, high: bool = False) -> tuple[float, float]:
     return (max(xs) if high else min(xs)), statistics.median(xs)
 
 
+def _section(title: str, *columns) -> str:
+    """Print a table's heading (the title in 62 characters, then each column right-aligned
+    in 9, or in the width given as (name, width)) and its rule; the rule, for later."""
+    cols = [c if isinstance(c, tuple) else (c, 9) for c in columns]
+    head = f"{title:<62}" + "".join(f" {name:>{width}}" for name, width in cols)
+    print(head)
+    rule = "-" * len(head)
+    print(rule)
+    return rule
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--stop-time", type=float, default=60.0,
@@ -354,10 +364,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 1
     print()
-    head = f"{'1. real-time factor, ' + f'{args.stop_time:g} s simulated':<62} " \
-           f"{'best':>9} {'median':>9}"
-    print(head)
-    print("-" * len(head))
+    rule = _section(f"1. real-time factor, {args.stop_time:g} s simulated", "best", "median")
     for key, what in (("rtf", "Master.run, no observer (setup included)"),
                       ("rtf_rec", "run_scenario, recorder -> results.csv (setup included)"),
                       ("rtf_e2e", "  same, end to end: build + run + summary.json")):
@@ -366,15 +373,15 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2
     print()
-    head = f"{'2. cost of one communication step':<62} {'best us':>9} {'median us':>9}"
-    print(head)
-    print("-" * len(head))
-    # best: (best of the 2N runs - best of the N runs) / N, each best being the run least
-    # disturbed; the best of the per-repeat differences would favour a disturbed N run
-    cb = (min(r["w2n"]) - min(r["wn"])) / n
-    cm = (statistics.median(r["w2n"]) - statistics.median(r["wn"])) / n
-    rb = (min(r["w2n_rec"]) - min(r["wn_rec"])) / n
-    rm = (statistics.median(r["w2n_rec"]) - statistics.median(r["wn_rec"])) / n
+    rule = _section("2. cost of one communication step", "best us", "median us")
+    def marginal(two, one):
+        """(best, median) of (run(2N) - run(N)) / N, from the best and the median runs:
+        each best is the run least disturbed (the best of the per-repeat differences
+        would favour a disturbed N run)."""
+        return (min(two) - min(one)) / n, (statistics.median(two) - statistics.median(one)) / n
+
+    cb, cm = marginal(r["w2n"], r["wn"])
+    rb, rm = marginal(r["w2n_rec"], r["wn_rec"])
     bb, bm = _bm(r["bare"])
     print(f"{'closed loop, marginal (run(2N) - run(N)) / N':<62} {cb * 1e6:>9.2f} "
           f"{cm * 1e6:>9.2f}")
@@ -386,7 +393,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{(cm - bm) * 1e6:>9.2f}")
     print("(closed loop: best = best 2N run - best N run, median likewise; a difference of two "
           "runs,\n it is the figure most sensitive to other load on the machine)")
-    print("-" * len(head))
+    print(rule)
     ratio = cb / bb
     print(f"{'ratio closed / bare: of the bests':<62} {ratio:>9.2f}")
     print(f"{'ratio closed / bare: of the medians':<62} {cm / bm:>9.2f}")
@@ -398,13 +405,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2b: CPU time, which other load on the machine disturbs far less than wall time
     print()
-    head = f"{'2b. CPU time of one communication step, marginal':<62} {'best us':>9} " \
-           f"{'median us':>9}"
-    print(head)
-    print("-" * len(head))
-
-    def marginal(two, one):
-        return (min(two) - min(one)) / n, (statistics.median(two) - statistics.median(one)) / n
+    rule = _section("2b. CPU time of one communication step, marginal", "best us", "median us")
 
     cpu = {
         "loop": marginal([c[0] for c in r["cpu2n"]], [c[0] for c in r["cpun"]]),
@@ -419,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
                       ("both", "  with the recorder: both processes"),
                       ("bare", "bare fmpy loop")):
         print(f"{what:<62} {cpu[key][0] * 1e6:>9.2f} {cpu[key][1] * 1e6:>9.2f}")
-    print("-" * len(head))
+    print(rule)
     for key, what in (("loop", "ratio closed / bare"),
                       ("rec", "ratio closed with the recorder, this process / bare"),
                       ("both", "ratio closed with the recorder, both processes / bare")):
@@ -431,9 +432,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 3
     print()
-    head = f"{'3. one-off setup':<62} {'best ms':>9} {'median ms':>9}"
-    print(head)
-    print("-" * len(head))
+    rule = _section("3. one-off setup", "best ms", "median ms")
     for key, what in (("setup", "PlantUnit.setup: FMU instantiation + initialization"),
                       ("build_fmu", "  of which build_fmu() (cache lookup: source hash)"),
                       ("md", "  of which fmpy.read_model_description (XML)"),
@@ -446,10 +445,8 @@ def main(argv: list[str] | None = None) -> int:
 
     # 4
     print()
-    head = f"{'4. breakdown of a closed-loop step (hover, N steps)':<62} " \
-           f"{'best us':>9} {'median us':>9} {'share':>6}"
-    print(head)
-    print("-" * len(head))
+    rule = _section("4. breakdown of a closed-loop step (hover, N steps)", "best us",
+                    "median us", ("share", 6))
     med = {key: statistics.median(p[key] for p in r["parts"]) for key, _ in PARTS}
     total = sum(med[key] for key in NO_RECORDER)
     for key, what in PARTS:
@@ -458,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
         b = min(p[key] for p in r["parts"])
         print(f"{what.format(**info):<62} {b / 1e3:>9.2f} {med[key] / 1e3:>9.2f} "
               f"{100 * med[key] / total:>5.0f}%")
-    print("-" * len(head))
+    print(rule)
     sums = [("exchange + master + checks", ("time_of", "exchange", "check")),
             ("sum: closed loop without recorder", NO_RECORDER)]
     for what, keys in sums:
