@@ -24,7 +24,6 @@ import tempfile
 import zipfile
 from contextlib import contextmanager
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 from . import variables as V
 
@@ -134,6 +133,10 @@ def _variables_c() -> str:
 
 def model_description(guid: str) -> str:
     """The ``modelDescription.xml`` for the given GUID."""
+    # here, not at the top: xml.sax.saxutils imports urllib.request (http, email, ssl),
+    # tens of milliseconds of every command's start
+    from xml.sax.saxutils import quoteattr
+
     reals, bools = V.REALS, V.BOOLEANS
     index = {v.name: i + 1 for i, v in enumerate(reals)}  # 1-based, in XML order
     index.update({v.name: len(reals) + i + 1 for i, v in enumerate(bools)})
