@@ -357,10 +357,14 @@ def _run(args: argparse.Namespace) -> int:
         return _run_ssp(args)
     if args.no_figures:
         return _run_scenario(args, False)
-    # first of all: the child that draws the figures loads matplotlib meanwhile
+    # first of all: the child that draws the figures loads matplotlib meanwhile; it is a
+    # fork of this process (one thread here, and one BLAS thread: main set it) made once
+    # numpy is imported, which both need
+    import numpy  # noqa: F401
+
     from quadcosim.cosim.figure_job import FigureJob
 
-    with FigureJob.start() as figures:
+    with FigureJob.start(fork=True) as figures:
         return _run_scenario(args, figures)
 
 
@@ -748,10 +752,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _only_thread() -> bool:
+    """No thread but this one and daemon threads (which end with the process anyway)."""
+    return all(t is threading.current_thread() or t.daemon for t in threading.enumerate())
+
+
 def main(argv: list[str] | None = None) -> int:
     """The command: its exit status (argparse's errors exit 2 by SystemExit)."""
-    from quadcosim.fmu import BuildError
-
     args = build_parser().parse_args(argv)
     if argv is None and args.func is _run:
         # this process is the run: one BLAS thread (the loop's arrays are a few numbers
@@ -764,22 +771,35 @@ def main(argv: list[str] | None = None) -> int:
         old = signal.signal(signal.SIGTERM, _raise_signalled)
     try:
         code = args.func(args)
-        if argv is None and args.func is _run:
-            # the process ends here, its files closed: the interpreter's final collection
-            # of every object (60-100 ms after a run) is left out
-            import gc
-
-            gc.freeze()
+        if argv is None and args.func is _run and not args.mavlink and _only_thread():
+            # the process ends here: its files are written and closed (results.csv is
+            # synced, the figure process has answered) and no other thread runs; the
+            # interpreter's teardown of every module and object (50-100 ms after a run)
+            # is left out
+            for f in (sys.stdout, sys.stderr):
+                try:
+                    f.flush()
+                except ValueError:  # closed
+                    pass
+                except OSError:  # the reader has gone: exit 120, as Python does
+                    code = code or 120
+            os._exit(code)
         return code
-    except BuildError as e:
-        print(f"quadcosim: the plant FMU cannot be built: {e}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         print("quadcosim: interrupted (SIGINT)", file=sys.stderr)
         return 128 + signal.SIGINT
     except _Signalled as e:
         print(f"quadcosim: stopped by {signal.Signals(e.signum).name}", file=sys.stderr)
         return 128 + e.signum
+    except Exception as e:
+        # the FMU's module is imported here, not first: a run starts its figure process
+        # before anything heavy is imported
+        from quadcosim.fmu import BuildError
+
+        if not isinstance(e, BuildError):
+            raise
+        print(f"quadcosim: the plant FMU cannot be built: {e}", file=sys.stderr)
+        return 1
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
