@@ -61,6 +61,24 @@ def unpacked(fmu: str | os.PathLike, key: str | None = None) -> Path:
     return target
 
 
+def identity(model_description: str | os.PathLike) -> tuple[str, str]:
+    """(guid, Co-Simulation model identifier) of a modelDescription.xml: what instantiation
+    needs. The file is read up to its CoSimulation element only (fmpy's
+    read_model_description builds the whole description, about 10 ms, for two strings)."""
+    import xml.etree.ElementTree as ET
+
+    guid = None
+    for _, el in ET.iterparse(os.fspath(model_description), events=("start",)):
+        if el.tag == "fmiModelDescription":
+            guid = el.get("guid")
+        elif el.tag == "CoSimulation":
+            if guid is None or not el.get("modelIdentifier"):
+                break
+            return guid, el.get("modelIdentifier")
+    raise ValueError(f"{model_description}: not an FMI 2.0 Co-Simulation model description "
+                     "(no guid or CoSimulation modelIdentifier)")
+
+
 def fmi2_callbacks(logger):
     """The FMI 2 callback functions of an instance: ``logger(env, name, status, category,
     message)`` (the FMU's formatted message, as bytes), and the C allocator. Keep the
@@ -119,11 +137,9 @@ class Plant:
         self.messages: list[str] = []
         path = Path(fmu) if fmu is not None else build_fmu()
         unzipdir = unpacked(path)
-        from fmpy import read_model_description
-
-        md = read_model_description(str(unzipdir / "modelDescription.xml"))
-        self._slave = FMU2Slave(guid=md.guid, unzipDirectory=str(unzipdir),
-                                modelIdentifier=md.coSimulation.modelIdentifier,
+        guid, model_identifier = identity(unzipdir / "modelDescription.xml")
+        self._slave = FMU2Slave(guid=guid, unzipDirectory=str(unzipdir),
+                                modelIdentifier=model_identifier,
                                 instanceName=instance_name)
 
         def logger(env, name, status, category, message):

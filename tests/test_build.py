@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -49,6 +50,25 @@ def test_model_description(fmu_path):
     assert [d.variable.name for d in md.derivatives][:3] == ["vx", "vy", "vz"]
     # the GUID is derived from the source hash
     assert md.guid == build.guid_for(build.source_hash())
+
+
+def test_the_plant_reads_the_identity_that_fmpy_reads(fmu_path, tmp_path):
+    """Plant instantiates with the guid and model identifier of plant.identity, which
+    reads the XML up to its CoSimulation element: fmpy's full reading is the oracle."""
+    from quadcosim.fmu.plant import identity, unpacked
+
+    xml = unpacked(fmu_path) / "modelDescription.xml"
+    md = read_model_description(str(xml))
+    assert identity(xml) == (md.guid, md.coSimulation.modelIdentifier)
+    # a description without Co-Simulation (or without a guid) is refused in one line
+    text = xml.read_text()
+    no_cs = tmp_path / "no-cs.xml"
+    no_cs.write_text(re.sub(r"<CoSimulation.*?</CoSimulation>", "", text, flags=re.S))
+    no_guid = tmp_path / "no-guid.xml"
+    no_guid.write_text(text.replace(f'guid="{md.guid}"', ""))
+    for bad in (no_cs, no_guid):
+        with pytest.raises(ValueError, match="not an FMI 2.0 Co-Simulation"):
+            identity(bad)
 
 
 def test_fmu_carries_its_sources_and_no_stale_binary(fmu_path):
