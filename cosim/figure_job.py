@@ -63,9 +63,20 @@ class FigureJob:
         self._out = Path()
 
     @classmethod
-    def start(cls) -> FigureJob:
+    def start(cls, fork: bool = False) -> FigureJob:
         """Start the child; it loads matplotlib at once. If no child can be started, the
-        job draws in this process when :meth:`submit` is called."""
+        job draws in this process when :meth:`submit` is called.
+
+        ``fork=True`` (the ``quadcosim run`` command, which knows its process) makes the
+        child a fork of this process where that is safe: on Linux, with this thread the
+        only one. The fork loads no second interpreter, and what this process has
+        imported (numpy) is not imported again. Otherwise, and if the fork fails, the
+        child is a new interpreter."""
+        if fork and _can_fork():
+            try:
+                return cls(_Forked())
+            except OSError:
+                pass
         # one BLAS thread (unless the environment says otherwise): the child does no
         # linear algebra, and numpy starts faster
         env = {"OPENBLAS_NUM_THREADS": "1", **os.environ}
@@ -123,6 +134,8 @@ class FigureJob:
             raise FigureError(f"the figure process did not finish within {timeout:g} s")\
                 from None
         answer = _answer(out)
+        if isinstance(proc, _Forked):  # one pipe for both: the child's stderr is in out
+            err = out
         if proc.returncode == 0 and answer.get("paths"):
             return [self._out / "fig4.png", self._out / "fig5.png"]
         if answer.get("errno") is not None:
@@ -144,6 +157,99 @@ class FigureJob:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _can_fork() -> bool:
+    import threading
+
+    return sys.platform.startswith("linux") and threading.active_count() == 1
+
+
+class _Forked:
+    """The figure child as a fork of this process, with the part of ``subprocess.Popen``
+    that :class:`FigureJob` uses: ``stdin`` (binary), ``communicate``, ``poll``, ``kill``,
+    ``returncode``. The child's stdout and stderr are one pipe; it runs in a session of
+    its own, as the new interpreter does, and it ends with ``os._exit`` (none of this
+    process's exit handlers run in it)."""
+
+    def __init__(self):
+        r_in, w_in = os.pipe()
+        r_out, w_out = os.pipe()
+        for f in (sys.stdout, sys.stderr):  # nothing buffered is written twice
+            f.flush()
+        pid = os.fork()
+        if pid == 0:  # the child
+            code = 1
+            try:
+                os.setsid()
+                os.dup2(r_in, 0)
+                os.dup2(w_out, 1)
+                os.dup2(w_out, 2)
+                for fd in (r_in, w_in, r_out, w_out):
+                    os.close(fd)
+                # the streams over the new 0, 1, 2, whatever this process's were
+                sys.stdin = open(0, closefd=False)  # noqa: SIM115
+                sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115
+                sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115
+                code = _child()
+                sys.stdout.flush()
+            except BaseException:  # noqa: BLE001 - never return into the parent's code
+                import traceback
+
+                traceback.print_exc()
+                sys.stderr.flush()
+            os._exit(code)
+        os.close(r_in)
+        os.close(w_out)
+        self.pid = pid
+        self.returncode: int | None = None
+        self.stdin = os.fdopen(w_in, "wb")
+        self._out = r_out
+        self._read = bytearray()
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            try:
+                os.kill(self.pid, 9)
+            except ProcessLookupError:
+                pass
+
+    def communicate(self, timeout: float | None = None) -> tuple[bytes, bytes]:
+        """The child's output to its end, then its exit status (``subprocess``'s
+        TimeoutExpired if the output has not ended within ``timeout`` seconds)."""
+        import select
+        import time
+
+        if self.stdin is not None:
+            try:
+                self.stdin.close()
+            except OSError:
+                pass
+            self.stdin = None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self._out is not None:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise subprocess.TimeoutExpired("figure process", timeout)
+            ready, _, _ = select.select([self._out], [], [], left)
+            if not ready:
+                continue
+            chunk = os.read(self._out, 65536)
+            if chunk:
+                self._read += chunk
+            else:
+                os.close(self._out)
+                self._out = None
+        if self.returncode is None:
+            self.returncode = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+        return bytes(self._read), b""
 
 
 def _answer(out: bytes) -> dict:

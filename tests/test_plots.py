@@ -331,6 +331,61 @@ def test_a_failure_in_the_figure_process_is_reported_with_its_reason(data, tmp_p
             job.wait()
 
 
+FORKED = """
+import sys, numpy as np
+from pathlib import Path
+from quadcosim.cosim.figure_job import FigureJob, _Forked
+d = dict(np.load(sys.argv[1]))
+out = Path(sys.argv[2])
+with FigureJob.start(fork=True) as job:
+    assert isinstance(job.proc, _Forked), job.proc  # one thread here, on Linux: a fork
+    if sys.argv[3] == "die":  # the parent dies before it sends anything
+        print(job.proc.pid, flush=True)
+        import os; os._exit(3)
+    job.submit(d, out, title="hover: completed", saturation={"theta": 2.0, "phi": 1.5})
+    print(job.wait())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork is Linux only")
+def test_the_forked_figure_process_draws_the_pngs_this_process_draws(data, tmp_path):
+    """The fork that ``quadcosim run`` makes (``FigureJob.start(fork=True)`` in a process
+    with one thread) against drawing here."""
+    d, _ = _with_saturation_flags(data)
+    np.savez(tmp_path / "d.npz", **d)
+    proc = subprocess.run([sys.executable, "-c", FORKED, str(tmp_path / "d.npz"),
+                           str(tmp_path / "fork"), "draw"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    here = plots.write_figures(None, tmp_path / "here", results=d, title="hover: completed",
+                               saturation={"theta": 2.0, "phi": 1.5})
+    for expected in here:
+        assert (tmp_path / "fork" / expected.name).read_bytes() == expected.read_bytes()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork is Linux only")
+def test_a_forked_figure_process_ends_when_its_parent_dies(data, tmp_path):
+    import time
+
+    np.savez(tmp_path / "d.npz", **data)
+    proc = subprocess.run([sys.executable, "-c", FORKED, str(tmp_path / "d.npz"),
+                           str(tmp_path / "fork"), "die"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    pid = int(proc.stdout.split()[0])
+    deadline = time.monotonic() + 30  # it may still be importing matplotlib
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        pytest.fail("the figure process outlived its parent")
+    assert not (tmp_path / "fork").exists()  # and it drew nothing
+
+
 def test_a_figure_process_given_nothing_is_ended_by_close():
     from quadcosim.cosim.figure_job import FigureJob
 
