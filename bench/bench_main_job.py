@@ -17,6 +17,9 @@ the table gives the median and the lowest of the repeats, and the ratios of the 
 3. the fixed cost of ``quadcosim run``: one communication step, no figures (imports,
    scenario, FMU instantiation, files).
 
+Both sides run from bytecode: quadcosim's sources are compiled first, as pip compiles the
+script's libraries when it installs them.
+
 The time of a process runs from its start to its exit, and the main job's figures are
 checked to be whole PNGs at each exit (the process that draws them is waited for). The
 CPU column is the processor time of a run, its child processes included: the main job
@@ -64,6 +67,21 @@ def _time(cmd: list[str]) -> tuple[float, float]:
     return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
+def _compile_sources() -> str:
+    """Compile quadcosim's modules to bytecode, as the script's libraries are (pip
+    compiles what it installs; an editable install's sources are compiled at their first
+    import, unless PYTHONDONTWRITEBYTECODE is set, where every run would compile them
+    again: 60-80 ms that a user's second run does not pay). What was done, in words."""
+    import compileall
+
+    ok = all(compileall.compile_dir(ROOT / d, quiet=1)
+             for d in ("quadcosim", "cosim", "fmu", "mavlink_bridge"))
+    why = (" (PYTHONDONTWRITEBYTECODE is set here)" if os.environ.get("PYTHONDONTWRITEBYTECODE")
+           else "")
+    return (f"quadcosim's sources compiled before the runs{why}" if ok
+            else "quadcosim's sources could not all be compiled: its runs compile them")
+
+
 def _complete_png(path: Path) -> bool:
     """A whole PNG: its signature first and its IEND chunk last."""
     data = path.read_bytes()
@@ -95,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             "run_one": q + ["run", str(SCENARIO), "--no-progress", "--no-figures",
                             "--stop-time", "0.0714285714285714", "--out", str(out / "one")],
         }
-        for cmd in cmds.values():  # warm-up: caches, the FMU build, .pyc files
+        compiled = _compile_sources()
+        for cmd in cmds.values():  # warm-up: caches, the FMU build
             _time(cmd)
         w: dict[str, list[float]] = {k: [] for k in cmds}
         cpu: dict[str, list[float]] = {k: [] for k in cmds}
@@ -126,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.repeat} repeats, interleaved, after one warm-up; Python "
           f"{platform.python_version()}, {platform.machine()}, {os.cpu_count()} CPUs")
     print(f"main job's files: {', '.join(files)} (the figures whole at every exit)")
+    print(f"bytecode: {compiled}")
     print(f"load average (1 min) before and after the repeats: {load[0]:.2f}, {load[1]:.2f} "
           "(the processes that the main job runs side by side need a free processor)")
     print()
