@@ -27,6 +27,7 @@ import random
 import re
 import struct
 import sys
+import time
 from array import array
 
 try:
@@ -117,20 +118,40 @@ def rows_text(rows: list[list[float]]) -> str:
     return rows_bytes(rows).decode("ascii")
 
 
+#: the helper's pause when its input is empty [s]. It sleeps instead of blocking in a
+#: read, so that the run's writes do not wake it: Linux puts a reader that a write wakes
+#: on the writer's processor, where its text then takes the loop's time (measured: the
+#: loop's pipe writes cost 1-2 us a point with a blocking reader). The run's side of the
+#: pipe is made large enough for the points of many pauses.
+POLL = 0.004
+
+
 def main(path: str, ncols: int) -> int:
-    inp = sys.stdin.buffer
+    fd = sys.stdin.fileno()
+    os.set_blocking(fd, False)
+    pending = bytearray()
     with open(path, "ab") as f:
         while True:
-            head = inp.read(8)
-            if len(head) < 8:
-                break
-            size = int.from_bytes(head, "little")
-            body = inp.read(size)
-            if len(body) < size:
-                break
-            v = array("d", body).tolist()
-            f.write(rows_bytes([v[i:i + ncols] for i in range(0, len(v), ncols)]))
-            f.flush()
+            try:
+                chunk = os.read(fd, 1 << 20)
+            except BlockingIOError:
+                time.sleep(POLL)
+                continue
+            if not chunk:  # the run has closed its end (or died): a block cut short is
+                break  # dropped
+            pending += chunk
+            at, wrote = 0, False
+            while len(pending) - at >= 8:
+                size = int.from_bytes(pending[at:at + 8], "little")
+                if len(pending) - at - 8 < size:
+                    break
+                v = array("d", pending[at + 8:at + 8 + size]).tolist()
+                at += 8 + size
+                f.write(rows_bytes([v[i:i + ncols] for i in range(0, len(v), ncols)]))
+                wrote = True
+            del pending[:at]
+            if wrote:
+                f.flush()
         os.fsync(f.fileno())
     return 0
 

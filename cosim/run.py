@@ -7,6 +7,7 @@ import itertools
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -52,6 +53,19 @@ def format_rows(table: np.ndarray) -> str:
     return rows_text(table.tolist())
 
 
+def _large_pipe(f, size: int = 1 << 20) -> None:
+    """Make a pipe hold ``size`` bytes where the system allows it (Linux: up to
+    /proc/sys/fs/pipe-max-size, 1 MiB by default), so that the CSV helper, which reads
+    between pauses, does not make the run wait: 1 MiB is some 2700 points of results.csv.
+    Elsewhere, or refused, the pipe stays as it is."""
+    try:
+        import fcntl
+
+        fcntl.fcntl(f.fileno(), fcntl.F_SETPIPE_SZ, size)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
 class Recorder(Observer):
     """Writes results.csv as the run goes and keeps the columns for the summary.
 
@@ -78,9 +92,9 @@ class Recorder(Observer):
 
     #: rows gathered before a block is made when nothing asks for an earlier flush
     BLOCK = 512
-    #: rows written in this process before a background helper takes over (about 25 ms
-    #: of text, some five minutes of flight at the paper's T)
-    BACKGROUND_AFTER = 4096
+    #: rows written in this process before a background helper takes over (about 7 ms
+    #: of text, 73 s of flight at the paper's T)
+    BACKGROUND_AFTER = 1024
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
                  flush_every: int = 1, keep: bool = True, background: bool = False,
@@ -162,6 +176,7 @@ class Recorder(Observer):
                 start_new_session=True)
         except OSError:  # no helper: the text is made here
             return
+        _large_pipe(self._writer.stdin)
         self._file.close()
         self._file = None
         self.handed_over_at = self._written
@@ -182,7 +197,9 @@ class Recorder(Observer):
         if not flat:
             return
         self._flat = []
-        rows = np.fromiter(flat, float, len(flat)).reshape(-1, self._width)
+        # struct packs the floats into doubles about five times faster than np.fromiter
+        rows = np.frombuffer(struct.pack(f"{len(flat)}d", *flat),
+                             dtype=np.float64).reshape(-1, self._width)
         block = rows[:, self._perm]
         if self._writer is not None:
             data = block.tobytes()
