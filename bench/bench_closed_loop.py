@@ -16,11 +16,14 @@ Measured, each repeat interleaved with the others, best and median over the repe
    length; median: from the medians); and of the bare fmpy loop of bench_fmu_step.py
    (set 4 inputs, doStep, get 12 outputs through :class:`quadcosim.fmu.plant.Plant`,
    after warm-up); and the closed loop again with the recorder writing results.csv as
-   ``run_scenario`` sets it up, timed up to the file's last line. Target: a closed-loop
-   step with the recorder at most 1.3 x the bare loop's (verdict on the ratio of the
-   medians). Garbage collection is off during these runs, as in bench_fmu_step.py. The
-   machine's other load shows most in the difference of two runs: compare the best and
-   the median, and the breakdown's sum (section 4).
+   ``run_scenario`` sets it up, timed up to the file's last line. The closed loop is
+   also timed in the loop, as the bare loop is: the 2N-step run's time from the
+   observers' start (after the units' set-up) to their stop, over 2N (a difference of
+   two runs carries the noise of both). Target: a closed-loop step with the recorder at
+   most 1.3 x the bare loop's (verdict on the ratio of the medians, timed in the loop).
+   Garbage collection is off during these runs, as in bench_fmu_step.py. The machine's
+   other load shows most in the difference of two runs: compare the best and the
+   median, and the breakdown's sum (section 4).
 2b. the same marginals in CPU time (getrusage: this process, and the CSV helper process
    once it has ended), which other load on a shared machine disturbs far less than wall
    time: this process's figure is what the wall time is when the helper has a processor
@@ -50,7 +53,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from quadcosim.cosim.master import Master
+from quadcosim.cosim.master import Master, Observer
 from quadcosim.cosim.run import Recorder, run_scenario
 from quadcosim.cosim.scenario import Scenario, load
 from quadcosim.cosim.units import check_finite
@@ -122,15 +125,29 @@ def _cpu() -> tuple[float, float]:
     return own.ru_utime + own.ru_stime, kids.ru_utime + kids.ru_stime
 
 
+class _LoopClock(Observer):
+    """The wall time of a run's loop: from the observers' start (after the units' set-up)
+    to the end of the observers' stop before it (with a recorder: the helper has written
+    results.csv's last line). Observers are called in order: this one comes last."""
+
+    def on_start(self, master) -> None:
+        self.t0 = time.perf_counter()
+
+    def on_stop(self, master, result) -> None:
+        self.wall = time.perf_counter() - self.t0
+
+
 def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
-                     cpu: list | None = None) -> float:
+                     cpu: list | None = None, loop: list | None = None) -> float:
     """Wall time [s] of Master.run(n) on a fresh system (setup included); with out_dir,
     with the recorder writing results.csv there, up to the file's last line. ``cpu``,
-    if given, receives the CPU seconds of the run: this process's, and the helper's."""
+    if given, receives the CPU seconds of the run: this process's, and the helper's;
+    ``loop`` the seconds per step of the loop alone (:class:`_LoopClock`)."""
     T = scenario.simulation.T
     units, connections = scenario.build()
+    clock = _LoopClock()
     master = Master(units, connections, step=T,
-                    observers=[_recorder(out_dir)] if out_dir else [])
+                    observers=[_recorder(out_dir), clock] if out_dir else [clock])
     script = scenario.script_runner(T)
     gc.disable()
     try:
@@ -143,6 +160,8 @@ def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
         gc.enable()
     if cpu is not None:
         cpu.append((c1[0] - c0[0], c1[1] - c0[1]))
+    if loop is not None:
+        loop.append(clock.wall / n)
     _check(result, master, f"closed loop, {n} steps")
     return wall if out_dir else result.wall_time
 
@@ -331,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     r: dict[str, list] = {key: [] for key in
                           ("rtf", "rtf_rec", "rtf_e2e", "w2n", "wn", "w2n_rec", "wn_rec",
                            "bare", "setup", "cpu2n", "cpun", "cpu2n_rec", "cpun_rec",
-                           "bare_cpu2n", "bare_cpun",
+                           "bare_cpu2n", "bare_cpun", "loop", "loop_rec",
                            "parts", "parts_rec")}
     with tempfile.TemporaryDirectory(prefix="bench_closed_loop-") as tmp:
         tmp = Path(tmp)
@@ -340,10 +359,11 @@ def main(argv: list[str] | None = None) -> int:
             r["bare"].append(fmu_step.fmpy_loop(fmu, cmds, io=True))
             r["bare_cpu2n"].append(bare_cpu(fmu, cmds2))
             r["bare_cpun"].append(bare_cpu(fmu, cmds))
-            r["w2n"].append(closed_loop_wall(scenario, 2 * n, cpu=r["cpu2n"]))
+            r["w2n"].append(closed_loop_wall(scenario, 2 * n, cpu=r["cpu2n"],
+                                             loop=r["loop"]))
             r["wn"].append(closed_loop_wall(scenario, n, cpu=r["cpun"]))
             r["w2n_rec"].append(closed_loop_wall(scenario, 2 * n, tmp / f"w2n-{i}",
-                                                 cpu=r["cpu2n_rec"]))
+                                                 cpu=r["cpu2n_rec"], loop=r["loop_rec"]))
             r["wn_rec"].append(closed_loop_wall(scenario, n, tmp / f"wn-{i}",
                                                 cpu=r["cpun_rec"]))
             parts, info = breakdown(scenario, n, None)
@@ -393,15 +413,30 @@ def main(argv: list[str] | None = None) -> int:
           f"{(cm - bm) * 1e6:>9.2f}")
     print("(closed loop: best = best 2N run - best N run, median likewise; a difference of two "
           "runs,\n it is the figure most sensitive to other load on the machine)")
+    lb, lm = _bm(r["loop"])
+    qb, qm = _bm(r["loop_rec"])
+    print(f"{'closed loop, timed in the loop (2N steps, set-up left out)':<62} {lb * 1e6:>9.2f} "
+          f"{lm * 1e6:>9.2f}")
+    print(f"{'  same, with the recorder, up to results.csv last line':<62} {qb * 1e6:>9.2f} "
+          f"{qm * 1e6:>9.2f}")
+    print("(timed in the loop: from the observers' start, after the units' set-up, to their\n"
+          " stop; with the recorder that includes the text of the points written before the\n"
+          " CSV helper takes over, and the wait for the helper's last line)")
     print(rule)
     ratio = cb / bb
-    print(f"{'ratio closed / bare: of the bests':<62} {ratio:>9.2f}")
-    print(f"{'ratio closed / bare: of the medians':<62} {cm / bm:>9.2f}")
-    print(f"{'ratio closed with the recorder / bare: of the bests':<62} {rb / bb:>9.2f}")
-    print(f"{'ratio closed with the recorder / bare: of the medians':<62} {rm / bm:>9.2f}")
-    verdict = "PASS" if rm / bm <= 1.3 else "FAIL"
+    print(f"{'ratio closed / bare, marginal: of the bests':<62} {ratio:>9.2f}")
+    print(f"{'ratio closed / bare, marginal: of the medians':<62} {cm / bm:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare, marginal: bests':<62} {rb / bb:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare, marginal: medians':<62} {rm / bm:>9.2f}")
+    print(f"{'ratio closed / bare, in the loop: of the bests':<62} {lb / bb:>9.2f}")
+    print(f"{'ratio closed / bare, in the loop: of the medians':<62} {lm / bm:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare, in the loop: bests':<62} {qb / bb:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare, in the loop: medians':<62} {qm / bm:>9.2f}")
+    paired = statistics.median(q / b for q, b in zip(r["loop_rec"], r["bare"], strict=True))
+    print(f"{'  same, median of the ratios repeat by repeat':<62} {paired:>9.2f}")
+    verdict = "PASS" if qm / bm <= 1.3 else "FAIL"
     print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
-          f"(of the medians): {verdict}")
+          f"(of the medians, timed in the loop as the bare loop is): {verdict}")
 
     # 2b: CPU time, which other load on the machine disturbs far less than wall time
     print()
