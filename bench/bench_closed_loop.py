@@ -54,7 +54,7 @@ import time
 from pathlib import Path
 
 from quadcosim.cosim.master import Master, Observer
-from quadcosim.cosim.run import Recorder, run_scenario
+from quadcosim.cosim.run import COLUMNS, Recorder, run_recorder, run_scenario
 from quadcosim.cosim.scenario import Scenario, load
 from quadcosim.cosim.units import check_finite
 from quadcosim.fmu import build_fmu
@@ -113,9 +113,9 @@ def _check(result, master: Master, what: str) -> None:
 
 # ---- 2. closed loop against the bare FMU loop ----------------------------------------------
 
-def _recorder(out_dir: Path) -> Recorder:
-    """The recorder as run_scenario sets it up for a run as fast as possible."""
-    return Recorder(out_dir / "results.csv", flush_every=50, background=True)
+def _recorder(out_dir: Path, n: int) -> Recorder:
+    """The recorder as run_scenario sets it up for a run of n steps as fast as possible."""
+    return run_recorder(out_dir / "results.csv", COLUMNS, None, n)
 
 
 def _cpu() -> tuple[float, float]:
@@ -147,7 +147,7 @@ def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
     units, connections = scenario.build()
     clock = _LoopClock()
     master = Master(units, connections, step=T,
-                    observers=[_recorder(out_dir), clock] if out_dir else [clock])
+                    observers=[_recorder(out_dir, n), clock] if out_dir else [clock])
     script = scenario.script_runner(T)
     gc.disable()
     try:
@@ -245,7 +245,7 @@ def breakdown(scenario: Scenario, n: int,
     plant, controller = master.by_name["plant"], master.by_name["controller"]
     if master.stepped != [plant, controller] or scenario.script_runner(T) is not None:
         raise RuntimeError("the breakdown's copy of the loop no longer matches the system")
-    recorder = _recorder(out_dir) if out_dir else None
+    recorder = _recorder(out_dir, n) if out_dir else None
     observe = recorder.on_step if recorder else _no_observer
     info = {"n_ft": len(master.feedthrough_order), "n_c": len(master.connections),
             "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS)}

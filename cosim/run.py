@@ -258,6 +258,24 @@ class Recorder(Observer):
                 self._file = None
 
 
+#: a run as fast as possible of at least this many steps starts its CSV helper at once
+#: (on the other processor, while the loop starts); a shorter one hands over after
+#: Recorder.BACKGROUND_AFTER points, if it gets there
+LONG_RUN = 4096
+
+
+def run_recorder(path: Path | None, columns: dict[str, str], realtime: float | None,
+                 n_steps: int | None) -> Recorder:
+    """The recorder of a run, as ``run_scenario`` and the SSP runner set it up: paced,
+    each point on disk at once; as fast as possible, blocks of 50 points, and the text
+    made by the helper process (from the start in a run of ``LONG_RUN`` steps or more)."""
+    if realtime:
+        return Recorder(path, columns=columns, flush_every=1)
+    long = n_steps is None or n_steps >= LONG_RUN
+    return Recorder(path, columns=columns, flush_every=50, background=True,
+                    background_after=0 if long else None)
+
+
 class Progress(Observer):
     """A tqdm progress bar over the communication steps."""
 
@@ -411,8 +429,8 @@ def _run(scenario, out_dir, realtime, progress, figures, observers, fmu) -> RunO
     columns = record_columns(units, connections, declared, COLUMNS)
     if not declared and any(u.name == "vehicle" for u in units):
         columns = {**columns, **VEHICLE_COLUMNS}
-    recorder = Recorder(out / "results.csv" if out else None, columns=columns,
-                        flush_every=1 if realtime else 50, background=not realtime)
+    recorder = run_recorder(out / "results.csv" if out else None, columns, realtime,
+                            scenario.simulation.n_steps)
     obs: list[Observer] = [recorder, *(observers or [])]
     summary_recorder = None
     if declared:  # what the summary reads, where the declared system has it (memory only)

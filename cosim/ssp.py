@@ -331,7 +331,7 @@ def run_ssp(path: str | Path, out_dir: str | Path | None, *, stop_time: float | 
     """Run an SSP archive with the master; results.csv (the pose of a component named
     plant, and every connected value as "component.variable") and summary.json."""
     from .master import Master
-    from .run import Progress, Recorder, summary_json
+    from .run import Progress, run_recorder, summary_json
     from .scenario import MAX_STEPS
     from .system import record_columns
 
@@ -347,8 +347,7 @@ def run_ssp(path: str | Path, out_dir: str | Path | None, *, stop_time: float | 
                            f"{float(s.step):g} s; at most {MAX_STEPS:,} steps in one run")
         out = Path(out_dir) if out_dir is not None else None
         columns = record_columns(s.units, s.connections, True, {})
-        recorder = Recorder(out / "results.csv" if out else None, columns=columns,
-                            flush_every=1 if realtime else 50)
+        recorder = run_recorder(out / "results.csv" if out else None, columns, realtime, n)
         obs = [recorder]
         if progress is not False:
             obs.append(Progress(n, float(s.step), enabled=progress))
