@@ -21,6 +21,10 @@ Measured, each repeat interleaved with the others, best and median over the repe
    observers' start (after the units' set-up) to their stop, over 2N (a difference of
    two runs carries the noise of both). Target: a closed-loop step with the recorder at
    most 1.3 x the bare loop's (verdict on the ratio of the medians, timed in the loop).
+2c. the same target on pairs: --pairs pairs of runs of --pair-steps steps, a bare loop
+   and a closed loop with the recorder back to back (in alternating order), and the
+   median of the pairs' ratios (with its quartiles). A shared machine's speed drifts by
+   tens of percent from one second to the next; both runs of a pair see the same speed.
    Garbage collection is off during these runs, as in bench_fmu_step.py. The machine's
    other load shows most in the difference of two runs: compare the best and the
    median, and the breakdown's sum (section 4).
@@ -35,7 +39,7 @@ Measured, each repeat interleaved with the others, best and median over the repe
    lift-off.
 
     python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
-                                      [--substeps S]
+                                      [--substeps S] [--pairs 21] [--pair-steps 20000]
 """
 
 from __future__ import annotations
@@ -164,6 +168,27 @@ def closed_loop_wall(scenario: Scenario, n: int, out_dir: Path | None = None,
         loop.append(clock.wall / n)
     _check(result, master, f"closed loop, {n} steps")
     return wall if out_dir else result.wall_time
+
+
+def paired(fmu: str, scenario: Scenario, pairs: int, n: int, tmp: Path) -> list[tuple]:
+    """(bare loop, closed loop with the recorder) seconds per step of ``pairs`` pairs of
+    n-step runs made back to back, in alternating order (bare first in the even pairs),
+    so that both runs of a pair see the machine at the same speed: the ratio of a pair
+    holds where the machine's speed drifts from second to second. The closed loop is
+    timed in the loop (:class:`_LoopClock`), its recorder set up as run_scenario sets up
+    a run of n steps."""
+    cmds = fmu_step.commands(n)
+    out = []
+    for i in range(pairs):
+        loop: list[float] = []
+        if i % 2 == 0:
+            bare = fmu_step.fmpy_loop(fmu, cmds, io=True)
+            closed_loop_wall(scenario, n, tmp / f"pair-{i}", loop=loop)
+        else:
+            closed_loop_wall(scenario, n, tmp / f"pair-{i}", loop=loop)
+            bare = fmu_step.fmpy_loop(fmu, cmds, io=True)
+        out.append((bare, loop[0]))
+    return out
 
 
 def bare_cpu(fmu: str, cmds) -> float:
@@ -327,12 +352,20 @@ def main(argv: list[str] | None = None) -> int:
                          "the breakdown time N steps (default 10000)")
     ap.add_argument("--scenario", type=Path, default=SCENARIO,
                     help="scenario file (default scenarios/hover.toml)")
+    ap.add_argument("--pairs", type=int, default=21,
+                    help="pairs of section 2c, each a bare loop and a closed loop with the "
+                         "recorder, back to back (default 21)")
+    ap.add_argument("--pair-steps", type=int, default=20_000,
+                    help="steps of each run of section 2c (default 20000: a long run, "
+                         "whose recorder has the CSV helper)")
     ap.add_argument("--substeps", type=int, default=SUBSTEPS_PER_T,
                     help="RK4 sub-steps per T of the plant, in both loops (default: the "
                          f"FMU's, {SUBSTEPS_PER_T})")
     args = ap.parse_args(argv)
-    if args.steps < 1 or args.repeat < 1 or not args.stop_time > 0 or args.substeps < 1:
-        ap.error("--steps, --repeat, --stop-time and --substeps must be positive")
+    if (args.steps < 1 or args.repeat < 1 or not args.stop_time > 0 or args.substeps < 1
+            or args.pairs < 1 or args.pair_steps < 1):
+        ap.error("--steps, --repeat, --stop-time, --substeps, --pairs and --pair-steps "
+                 "must be positive")
 
     fmu = str(build_fmu())
     scenario = load(args.scenario, [f"plant.substeps={args.substeps}"],
@@ -373,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
             rec, e2e = rtf_recorder(scenario, tmp / f"run-{i}")
             r["rtf_rec"].append(rec)
             r["rtf_e2e"].append(e2e)
+        pairs = paired(fmu, scenario, args.pairs, args.pair_steps, tmp)
     timer_ns = timer_overhead_ns()
 
     print(f"Closed loop of {args.scenario.name} against the bare Quadrotor FMU loop, fmpy, "
@@ -432,11 +466,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'ratio closed / bare, in the loop: of the medians':<62} {lm / bm:>9.2f}")
     print(f"{'ratio closed with the recorder / bare, in the loop: bests':<62} {qb / bb:>9.2f}")
     print(f"{'ratio closed with the recorder / bare, in the loop: medians':<62} {qm / bm:>9.2f}")
-    paired = statistics.median(q / b for q, b in zip(r["loop_rec"], r["bare"], strict=True))
-    print(f"{'  same, median of the ratios repeat by repeat':<62} {paired:>9.2f}")
+    by_repeat = statistics.median(q / b for q, b in zip(r["loop_rec"], r["bare"], strict=True))
+    print(f"{'  same, median of the ratios repeat by repeat':<62} {by_repeat:>9.2f}")
     verdict = "PASS" if qm / bm <= 1.3 else "FAIL"
     print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
           f"(of the medians, timed in the loop as the bare loop is): {verdict}")
+
+    # 2c: paired runs, which a machine whose speed drifts by the second disturbs least
+    print()
+    rule = _section(f"2c. {len(pairs)} pairs of runs of {args.pair_steps} steps, back to back",
+                    "median", "quartiles", ("", 6))
+    ratios = sorted(q / b for b, q in pairs)
+    q1, q2, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
+    print(f"{'bare fmpy loop, us per step':<62} "
+          f"{statistics.median(b for b, _ in pairs) * 1e6:>9.2f}")
+    print(f"{'closed loop with the recorder (in the loop), us per step':<62} "
+          f"{statistics.median(q for _, q in pairs) * 1e6:>9.2f}")
+    print(f"{'ratio closed with the recorder / bare, pair by pair':<62} {q2:>9.2f} "
+          f"{q1:>5.2f}-{q3:.2f}")
+    print(rule)
+    verdict = "PASS" if q2 <= 1.3 else "FAIL"
+    print(f"target, on the median of the pairs' ratios: at most 1.3: {verdict}")
 
     # 2b: CPU time, which other load on the machine disturbs far less than wall time
     print()

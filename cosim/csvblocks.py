@@ -16,8 +16,9 @@ block is made with ``repr``.
 Run as a script (``python csvblocks.py PATH NCOLS``), this file is the helper: it reads
 blocks from stdin until it closes (each an 8-byte little-endian length, then that many
 bytes of native float64, rows of NCOLS values), appends each to PATH as text and flushes
-it; a block cut short (its sender killed) is dropped. It imports the standard library
-and orjson only, so that it starts in a few milliseconds.
+it, syncs the file to disk every MiB and at the end, and exits without the interpreter's
+teardown; a block cut short (its sender killed) is dropped. It imports the standard
+library and orjson only, so that it starts in a few milliseconds.
 """
 
 from __future__ import annotations
@@ -124,12 +125,17 @@ def rows_text(rows: list[list[float]]) -> str:
 #: loop's pipe writes cost 1-2 us a point with a blocking reader). The run's side of the
 #: pipe is made large enough for the points of many pauses.
 POLL = 0.004
+#: the helper syncs the file to disk each time it has written this many bytes more, so
+#: that the sync at the end, which the run waits for, has at most this much to write
+SYNC_EVERY = 1 << 20
 
 
 def main(path: str, ncols: int) -> int:
     fd = sys.stdin.fileno()
     os.set_blocking(fd, False)
     pending = bytearray()
+    unsynced = 0
+    sync = getattr(os, "fdatasync", os.fsync)
     with open(path, "ab") as f:
         while True:
             try:
@@ -147,14 +153,22 @@ def main(path: str, ncols: int) -> int:
                     break
                 v = array("d", pending[at + 8:at + 8 + size]).tolist()
                 at += 8 + size
-                f.write(rows_bytes([v[i:i + ncols] for i in range(0, len(v), ncols)]))
+                unsynced += f.write(rows_bytes([v[i:i + ncols]
+                                                for i in range(0, len(v), ncols)]))
                 wrote = True
             del pending[:at]
             if wrote:
                 f.flush()
+            if unsynced >= SYNC_EVERY:
+                sync(f.fileno())
+                unsynced = 0
         os.fsync(f.fileno())
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1], int(sys.argv[2])))
+    code = main(sys.argv[1], int(sys.argv[2]))
+    # the file is synced and closed: the interpreter's teardown, which the run would
+    # wait for, is left out
+    sys.stderr.flush()
+    os._exit(code)

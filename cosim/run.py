@@ -258,22 +258,24 @@ class Recorder(Observer):
                 self._file = None
 
 
-#: a run as fast as possible of at least this many steps starts its CSV helper at once
-#: (on the other processor, while the loop starts); a shorter one hands over after
-#: Recorder.BACKGROUND_AFTER points, if it gets there
-LONG_RUN = 4096
+#: a run as fast as possible of at least this many steps (or of no set length) has its
+#: text made by the CSV helper, started with the run (it is ready within 30-50 ms, while
+#: the loop fills the pipe, and at the end the run waits 10-25 ms for its last lines and
+#: fsync); a shorter run writes its text itself (6-7 us a point): measured in hover, the
+#: helper is the faster from between 5000 and 20000 steps
+LONG_RUN = 8192
 
 
 def run_recorder(path: Path | None, columns: dict[str, str], realtime: float | None,
                  n_steps: int | None) -> Recorder:
     """The recorder of a run, as ``run_scenario`` and the SSP runner set it up: paced,
-    each point on disk at once; as fast as possible, blocks of 50 points, and the text
-    made by the helper process (from the start in a run of ``LONG_RUN`` steps or more)."""
+    each point on disk at once; as fast as possible, blocks of 50 points, their text
+    made by the helper process in a run of ``LONG_RUN`` steps or more."""
     if realtime:
         return Recorder(path, columns=columns, flush_every=1)
     long = n_steps is None or n_steps >= LONG_RUN
-    return Recorder(path, columns=columns, flush_every=50, background=True,
-                    background_after=0 if long else None)
+    return Recorder(path, columns=columns, flush_every=50, background=long,
+                    background_after=0)
 
 
 class Progress(Observer):

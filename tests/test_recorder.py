@@ -304,15 +304,15 @@ def test_the_helper_writes_every_block_it_received_when_the_run_is_killed(tmp_pa
 
 def test_a_run_writes_its_text_where_its_pace_and_length_ask(tmp_path):
     """Paced: every point on disk at once, in the run's process. As fast as possible: the
-    helper, from the start in a long run; a short run (the main job's 281 points) keeps
-    its text in the run's process unless it reaches the hand-over."""
+    helper, from the start, in a long run; a short run (the main job's 281 points, or
+    one that would end before a helper is ready) writes its text itself."""
     from quadcosim.cosim.run import LONG_RUN, run_recorder
 
     path = tmp_path / "results.csv"
     paced = run_recorder(path, COLUMNS, 1.0, 10 * LONG_RUN)
     assert (paced.flush_every, paced.background) == (1, False)
-    short = run_recorder(path, COLUMNS, None, 281)
-    assert short.background and short.background_after == Recorder.BACKGROUND_AFTER > 281
+    for n in (281, LONG_RUN - 1):
+        assert not run_recorder(path, COLUMNS, None, n).background
     for n in (LONG_RUN, None):  # None: until stopped
         long = run_recorder(path, COLUMNS, None, n)
         assert long.background and long.background_after == 0
