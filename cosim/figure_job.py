@@ -10,8 +10,10 @@ written, or raises: :class:`OSError` (with the file's name) when a PNG cannot be
 :class:`FigureError` for any other failure of the child, with its message.
 :meth:`FigureJob.close` ends a child that was given nothing to draw (a failed set-up).
 
-The child (``python -P -m quadcosim.cosim.figure_job``) draws the two figures in two
-processes where ``os.fork`` exists (it forks once its imports are done, so the second
+The child is a new interpreter (``python -P -m quadcosim.cosim.figure_job``), or, for
+``quadcosim run`` on Linux, a fork of the run's process made once numpy is imported
+(``FigureJob.start(fork=True)``: no second interpreter, no second numpy import). It
+draws the two figures in two processes where ``os.fork`` exists (it forks once its imports are done, so the second
 process costs no second import), else one after the other. It runs in a session of its
 own: Ctrl-C at the terminal reaches the run, which stops at a communication point and
 then has its figures drawn, not the child. If the parent dies, the child's input closes
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Mapping
@@ -177,7 +180,12 @@ class _Forked:
         r_out, w_out = os.pipe()
         for f in (sys.stdout, sys.stderr):  # nothing buffered is written twice
             f.flush()
-        pid = os.fork()
+        try:
+            pid = os.fork()
+        except OSError:
+            for fd in (r_in, w_in, r_out, w_out):
+                os.close(fd)
+            raise
         if pid == 0:  # the child
             code = 1
             try:
@@ -217,7 +225,7 @@ class _Forked:
     def kill(self) -> None:
         if self.poll() is None:
             try:
-                os.kill(self.pid, 9)
+                os.kill(self.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
 
