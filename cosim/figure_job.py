@@ -13,11 +13,11 @@ written, or raises: :class:`OSError` (with the file's name) when a PNG cannot be
 The child is a new interpreter (``python -P -m quadcosim.cosim.figure_job``), or, for
 ``quadcosim run`` on Linux, a fork of the run's process made once numpy is imported
 (``FigureJob.start(fork=True)``: no second interpreter, no second numpy import). It
-draws the two figures in two processes where ``os.fork`` exists (it forks once its imports are done, so the second
-process costs no second import), else one after the other. It runs in a session of its
-own: Ctrl-C at the terminal reaches the run, which stops at a communication point and
-then has its figures drawn, not the child. If the parent dies, the child's input closes
-and it exits without drawing.
+draws the two figures in two processes where ``os.fork`` exists (it forks once its
+imports are done, so the second process costs no second import), else one after the
+other. It runs in a session of its own: Ctrl-C at the terminal reaches the run, which
+stops at a communication point and then has its figures drawn, not the child. If the
+parent dies, the child's input closes and it exits without drawing.
 
 The wire: one line of JSON (the output folder, the title, the saturation levels, the
 column names, the number of rows), then the columns as native float64, one after the
