@@ -212,14 +212,67 @@ def _time_grid(fig, axes) -> None:
                               color=rc["xtick.color"], gid="time ticks"))
 
 
+def _value_ticks(fig, ax) -> None:
+    """The y axis's ticks, as matplotlib would draw them, made of one grid line, one line
+    of tick marks and a text per label, instead of five artists per tick (matplotlib
+    builds a tick of two marks, a grid line and two labels; the y ticks were about a
+    third of a figure's drawing). The ticks are those of the axis's locator and formatter
+    at the axes' final limits, placed as matplotlib places them (the labels ``size + pad``
+    points left of the axes, the formatter's offset, if any, above the axes' top left);
+    the PNGs are pixel for pixel those that matplotlib's own ticks draw, which the tests
+    check. Called once the axes' data and limits are final."""
+    import matplotlib as mpl
+    from matplotlib.lines import TICKLEFT, Line2D
+    from matplotlib.text import Text
+    from matplotlib.ticker import NullFormatter, NullLocator
+    from matplotlib.transforms import offset_copy
+
+    lo, hi = sorted(ax.get_ylim())
+    eps = 1e-10 * (hi - lo)
+    yaxis = ax.yaxis
+    locs = [y for y in yaxis.get_majorticklocs() if lo - eps <= y <= hi + eps]
+    formatter = yaxis.get_major_formatter()
+    labels = formatter.format_ticks(locs)
+    offset = formatter.get_offset() if locs else ""
+    yaxis.set_major_locator(NullLocator())
+    yaxis.set_major_formatter(NullFormatter())
+    if not locs:
+        return
+    rc = mpl.rcParams
+    tr = ax.get_yaxis_transform()
+    ax.add_artist(Line2D(np.tile([0.0, 1.0, np.nan], len(locs)), np.repeat(locs, 3),
+                         transform=tr, color=rc["grid.color"],
+                         linestyle=rc["grid.linestyle"], zorder=1.5, gid="value grid",
+                         **_GRID))
+    # in the axes, where its axis would be drawn (zorder 1.5: above the grid, under the
+    # data's lines, the spines and the titles), and not clipped to the axes
+    axis = {"zorder": 1.5, "clip_on": False}
+    ax.add_artist(Line2D(np.zeros(len(locs)), locs, transform=tr, linestyle="None",
+                         marker=TICKLEFT, markersize=rc["ytick.major.size"],
+                         markeredgewidth=rc["ytick.major.width"], color=rc["ytick.color"],
+                         gid="value ticks", **axis))
+    text = {"fontsize": rc["ytick.labelsize"], "color": rc["ytick.color"], **axis}
+    at = offset_copy(tr, fig=fig, x=-(rc["ytick.major.size"] + rc["ytick.major.pad"]),
+                     units="points")
+    for y, label in zip(locs, labels, strict=True):
+        ax.add_artist(Text(0.0, y, label, transform=at, ha="right", va="center_baseline",
+                           gid="tick label", **text))
+    if offset:
+        ax.add_artist(Text(0.0, 1.0, offset, ha="left", va="baseline",
+                           transform=offset_copy(ax.transAxes, fig=fig, y=3, units="points"),
+                           gid="offset", **text))
+
+
 def _finish(fig, axes, t, n: int, title: str) -> None:
-    """Title and time range; "no data" for an empty run."""
+    """Title and time range; "no data" for an empty run; the y ticks (_value_ticks)."""
     if n == 0:
         _no_data(fig, axes)
         title += " - no data"
     elif n > 1 and t[-1] > t[0]:
         axes[0].set_xlim(t[0], t[-1])
     _time_grid(fig, axes)
+    for ax in axes:
+        _value_ticks(fig, ax)
     fig.suptitle(title, y=0.985)
 
 

@@ -151,7 +151,9 @@ def test_figure5_lines_and_saturation(data, tmp_path):
     assert all(a.get_ylabel().endswith("[rad/s²]") for a in fig.axes[1:])
     # without saturation: no dashed lines at all
     fig = plots.build_figure5(data)
-    assert all(ln.get_linestyle() == "-" for a in fig.axes for ln in a.get_lines())
+    data_lines = [ln for a in fig.axes for ln in a.get_lines()
+                  if ln.get_gid() not in ("value ticks", "value grid", "time grid")]
+    assert data_lines and all(ln.get_linestyle() == "-" for ln in data_lines)
 
 
 def test_header_only_csv_gives_no_data_figures(tmp_path):
@@ -261,6 +263,11 @@ def test_figure5_shades_the_intervals_of_each_active_saturation_level(data):
     assert not [c for x in plots.build_figure5(data).axes for c in x.collections]
 
 
+def _y_tick_labels(fig, ax):
+    """The y tick labels of a panel, and its offset text if any (plots._value_ticks)."""
+    return [t for t in ax.texts if t.get_gid() in ("tick label", "offset")]
+
+
 @pytest.mark.parametrize("which", ["fig4", "fig5"])
 def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, which):
     d, _ = _with_saturation_flags(data)
@@ -273,9 +280,10 @@ def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, whic
     texts = [fig._suptitle, *(t for leg in fig.legends for t in leg.get_texts())]
     for ax in fig.axes:
         texts += [ax.yaxis.label, ax.xaxis.label, ax.title, ax._left_title]
-        for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
-            texts += [tick.label1 for tick in axis.get_major_ticks()  # the drawn ones
-                      if min(lo, hi) <= tick.get_loc() <= max(lo, hi)]
+        lo, hi = ax.get_xlim()
+        texts += [tick.label1 for tick in ax.xaxis.get_major_ticks()  # the drawn ones
+                  if min(lo, hi) <= tick.get_loc() <= max(lo, hi)]
+        texts += _y_tick_labels(fig, ax)
     for text in texts:
         if not text.get_text() or not text.get_visible():
             continue
@@ -286,11 +294,46 @@ def test_fixed_layout_keeps_every_label_inside_the_figure_and_aligned(data, whic
     xs = {round(ax.yaxis.label.get_window_extent(r).x1, 6) for ax in fig.axes}
     assert len(xs) == 1
     for ax in fig.axes:
-        ticks = [t.get_window_extent(r).x0 for t in ax.get_yticklabels() if t.get_text()]
-        assert ax.yaxis.label.get_window_extent(r).x1 < min(ticks)
+        ticks = [t.get_window_extent(r).x0 for t in _y_tick_labels(fig, ax)]
+        assert ticks and ax.yaxis.label.get_window_extent(r).x1 < min(ticks)
     # stacked panels do not overlap one another
     for upper, lower in zip(fig.axes, fig.axes[1:], strict=False):
         assert lower.get_window_extent(r).y1 < upper.get_window_extent(r).y0
+
+
+def _variants(data):
+    """Data whose y ticks take each of the formatter's forms: plain, long labels, tiny
+    values (a scientific offset), values far from zero (an additive offset), one point,
+    and none."""
+    d, _ = _with_saturation_flags(data)
+    out = {"plain": d, "long labels": {**d, "u": d["u"] * 1000.0}}
+    out["tiny"] = {k: (v * 1e-6 if k != "time" else v) for k, v in d.items()}
+    out["offset"] = {k: (v + 1000.0 if k != "time" else v) for k, v in d.items()}
+    out["one point"] = {k: v[:1] for k, v in d.items()}
+    out["no data"] = {k: v[:0] for k, v in d.items()}
+    return out
+
+
+@pytest.mark.parametrize("which", ["fig4", "fig5"])
+def test_the_y_ticks_are_pixel_for_pixel_matplotlibs_own(data, which, monkeypatch):
+    """The y ticks made as three kinds of artist (plots._value_ticks) against the same
+    figure with matplotlib's own ticks (_value_ticks made a no-op: matplotlib's locator,
+    formatter and Tick artists draw them)."""
+
+    def pixels(d):
+        fig = (plots.build_figure4(d, title="hover") if which == "fig4"
+               else plots.build_figure5(d, title="hover", saturation={"phi": 2.0}))
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+    variants = _variants(data)
+    ours = {name: pixels(d) for name, d in variants.items()}
+    monkeypatch.setattr(plots, "_value_ticks", lambda fig, ax: None)
+    for name, d in variants.items():
+        theirs = pixels(d)
+        assert ours[name].shape == theirs.shape
+        differ = np.argwhere((ours[name] != theirs).any(axis=2))
+        assert not differ.size, f"{name}: {len(differ)} pixels differ, e.g. at {differ[:3]}"
 
 
 # ---- the figure process (quadcosim.cosim.figure_job) ---------------------------------
