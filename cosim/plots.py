@@ -187,8 +187,9 @@ def _new_figure(size: tuple[float, float], nrows: int, layout: Mapping[str, floa
 def _time_grid(fig, axes) -> None:
     """The bottom panel's time ticks as a grid line and tick marks in the panels above it:
     in each, one line through every tick (the grid's style, under the data, as an axis's
-    grid is) and one line of tick marks along its bottom edge (in the figure, outside the
-    panel, as a tick's mark is)."""
+    grid is) and one line of tick marks along its bottom edge (outside the panel, drawn
+    where the axis would draw them). The PNGs are pixel for pixel those of matplotlib's
+    own shared time axis, which the tests check."""
     import matplotlib as mpl
     from matplotlib.lines import TICKDOWN, Line2D
 
@@ -206,10 +207,11 @@ def _time_grid(fig, axes) -> None:
         ax.add_artist(Line2D(gx, gy, transform=tr, color=rc["grid.color"],
                              linestyle=rc["grid.linestyle"], zorder=1.5, gid="time grid",
                              **_GRID))
-        fig.add_artist(Line2D(locs, np.zeros_like(locs), transform=tr, linestyle="None",
-                              marker=TICKDOWN, markersize=rc["xtick.major.size"],
-                              markeredgewidth=rc["xtick.major.width"],
-                              color=rc["xtick.color"], gid="time ticks"))
+        ax.add_artist(Line2D(locs, np.zeros_like(locs), transform=tr, linestyle="None",
+                             marker=TICKDOWN, markersize=rc["xtick.major.size"],
+                             markeredgewidth=rc["xtick.major.width"],
+                             color=rc["xtick.color"], gid="time ticks", zorder=1.5,
+                             clip_on=False))
 
 
 def _value_ticks(fig, ax) -> None:

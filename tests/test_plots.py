@@ -152,7 +152,8 @@ def test_figure5_lines_and_saturation(data, tmp_path):
     # without saturation: no dashed lines at all
     fig = plots.build_figure5(data)
     data_lines = [ln for a in fig.axes for ln in a.get_lines()
-                  if ln.get_gid() not in ("value ticks", "value grid", "time grid")]
+                  if ln.get_gid() not in ("value ticks", "value grid", "time grid",
+                                          "time ticks")]
     assert data_lines and all(ln.get_linestyle() == "-" for ln in data_lines)
 
 
@@ -334,6 +335,41 @@ def test_the_y_ticks_are_pixel_for_pixel_matplotlibs_own(data, which, monkeypatc
         assert ours[name].shape == theirs.shape
         differ = np.argwhere((ours[name] != theirs).any(axis=2))
         assert not differ.size, f"{name}: {len(differ)} pixels differ, e.g. at {differ[:3]}"
+
+
+@pytest.mark.parametrize("which", ["fig4", "fig5"])
+def test_the_time_ticks_above_the_bottom_panel_are_pixel_for_pixel_matplotlibs_own(
+        data, which, monkeypatch):
+    """The upper panels' time grid and tick marks (plots._time_grid) against matplotlib's
+    own shared time axis: every panel with the bottom panel's locator, whose inner tick
+    labels matplotlib hides."""
+    from matplotlib.ticker import MaxNLocator
+
+    d, _ = _with_saturation_flags(data)
+
+    def pixels():
+        fig = (plots.build_figure4(d, title="hover") if which == "fig4"
+               else plots.build_figure5(d, title="hover", saturation={"phi": 2.0}))
+        fig.canvas.draw()
+        return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+    ours = pixels()
+
+    def shared_axis_figure(size, nrows, layout):
+        fig = plots._agg_figure(size)
+        axes = fig.subplots(nrows, 1, sharex=True, squeeze=False, gridspec_kw=layout)[:, 0]
+        for ax in axes:
+            ax.grid(True, **plots._GRID)
+            ax.yaxis.set_major_locator(MaxNLocator(4))
+            ax.yaxis.set_label_coords(plots._YLABEL_X, 0.5)
+        axes[-1].xaxis.set_major_locator(MaxNLocator(8))
+        axes[-1].set_xlabel("t [s]")
+        return fig, axes
+
+    monkeypatch.setattr(plots, "_new_figure", shared_axis_figure)
+    monkeypatch.setattr(plots, "_time_grid", lambda fig, axes: None)
+    differ = np.argwhere((ours != pixels()).any(axis=2))
+    assert not differ.size, f"{len(differ)} pixels differ, e.g. at {differ[:3]}"
 
 
 # ---- the figure process (quadcosim.cosim.figure_job) ---------------------------------
