@@ -260,9 +260,9 @@ class Recorder(Observer):
 
 #: a run as fast as possible of at least this many steps (or of no set length) has its
 #: text made by the CSV helper, started with the run (it is ready within 30-50 ms, while
-#: the loop fills the pipe, and at the end the run waits 10-25 ms for its last lines and
-#: fsync); a shorter run writes its text itself (6-7 us a point): measured in hover, the
-#: helper is the faster from between 5000 and 20000 steps
+#: the loop fills the pipe, and at the end the run waits 3-6 ms for its last lines and
+#: the file's sync); a shorter run writes its text itself (6-7 us a point): measured in
+#: hover, the helper is the faster from between 5000 and 20000 steps
 LONG_RUN = 8192
 
 
