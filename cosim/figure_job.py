@@ -179,7 +179,11 @@ class _Forked:
         r_in, w_in = os.pipe()
         r_out, w_out = os.pipe()
         for f in (sys.stdout, sys.stderr):  # nothing buffered is written twice
-            f.flush()
+            if f is not None:  # (None: started without it)
+                try:
+                    f.flush()
+                except (OSError, ValueError):
+                    pass
         try:
             pid = os.fork()
         except OSError:
@@ -190,10 +194,16 @@ class _Forked:
             code = 1
             try:
                 os.setsid()
-                os.dup2(r_in, 0)
-                os.dup2(w_out, 1)
-                os.dup2(w_out, 2)
-                for fd in (r_in, w_in, r_out, w_out):
+                # the pipes' ends above 2 first (where this process was started without
+                # a stdin, stdout or stderr, a pipe may have got 0, 1 or 2), then on 0-2
+                import fcntl
+
+                inp = fcntl.fcntl(r_in, fcntl.F_DUPFD, 3)
+                out = fcntl.fcntl(w_out, fcntl.F_DUPFD, 3)
+                os.dup2(inp, 0)
+                os.dup2(out, 1)
+                os.dup2(out, 2)
+                for fd in {r_in, w_in, r_out, w_out, inp, out} - {0, 1, 2}:
                     os.close(fd)
                 # the streams over the new 0, 1, 2, whatever this process's were
                 sys.stdin = open(0, closefd=False)  # noqa: SIM115

@@ -283,7 +283,8 @@ class Progress(Observer):
 
     def __init__(self, n_steps: int | None, T: float, enabled: bool | None = None):
         self.n_steps, self.T = n_steps, T
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.enabled = (sys.stderr is not None and sys.stderr.isatty()) if enabled is None \
+            else enabled
         self.bar = None
 
     def on_start(self, master: Master) -> None:

@@ -778,7 +778,8 @@ def main(argv: list[str] | None = None) -> int:
             # is left out
             for f in (sys.stdout, sys.stderr):
                 try:
-                    f.flush()
+                    if f is not None:  # (None: started without it)
+                        f.flush()
                 except ValueError:  # closed
                     pass
                 except OSError:  # the reader has gone: exit 120, as Python does

@@ -494,6 +494,24 @@ def test_run_reports_a_figure_it_cannot_write_and_keeps_the_other_files(tmp_path
     assert png_shape(out / "fig5.png") == (800, 800)
 
 
+@pytest.mark.parametrize("closed", [(1,), (1, 2), (0, 1, 2)])
+def test_a_run_started_without_stdout_or_stderr_writes_all_its_files(tmp_path, fmu_path,
+                                                                    closed):
+    """Started with some of 0, 1, 2 closed (a cron job, a daemon), the run and its forked
+    figure process, whose pipes may then get those numbers, still write every file."""
+    out = tmp_path / "o"
+    close = " ".join(f"{fd}<&-" if fd == 0 else f"{fd}>&-" for fd in closed)
+    proc = subprocess.run(["sh", "-c", f'exec "$@" {close}', "sh", sys.executable, "-m",
+                           "quadcosim.cli", "run", str(HOVER), "--stop-time", "1",
+                           "--out", str(out)], timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0
+    assert png_shape(out / "fig4.png") == (1000, 800)
+    assert png_shape(out / "fig5.png") == (800, 800)
+    with open(out / "results.csv", newline="") as f:
+        assert len(list(csv.reader(f))) == 1 + 14 + 1
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+
+
 def test_ctrl_c_stops_the_run_and_its_figures_are_still_drawn(tmp_path, fmu_path):
     """Ctrl-C at a terminal signals the whole foreground process group: the run stops at
     a communication point, and the figure process (in a session of its own) draws."""
