@@ -19,9 +19,10 @@ other. It runs in a session of its own: Ctrl-C at the terminal reaches the run, 
 stops at a communication point and then has its figures drawn, not the child. If the
 parent dies, the child's input closes and it exits without drawing.
 
-The wire: one line of JSON (the output folder, the title, the saturation levels, the
-column names, the number of rows), then the columns as native float64, one after the
-other. The answer: one line of JSON on the child's stdout, ``{"paths": [...]}`` or
+The wire, per run: one line of JSON (the output folder, the title, the saturation levels,
+the column names, the number of rows), then the columns as native float64, one after the
+other; the child draws each run as it arrives, until its input closes. The answer: one
+line of JSON per run on the child's stdout, ``{"paths": [...]}`` or
 ``{"error": ..., "errno": ..., "filename": ...}``.
 """
 
@@ -57,24 +58,24 @@ class FigureError(RuntimeError):
 
 
 class FigureJob:
-    """One child process that draws fig4.png and fig5.png of one run."""
+    """One child process that draws fig4.png and fig5.png of a run (or of several runs,
+    in turn)."""
 
     def __init__(self, proc: subprocess.Popen | None):
         self.proc = proc
-        self._sent = False
-        self._here: tuple = ()
-        self._out = Path()
+        self._jobs: list[tuple] = []  # per submitted run: its folder (and its data, drawn
+        # here, if there is no child)
 
     @classmethod
     def start(cls, fork: bool = False) -> FigureJob:
         """Start the child; it loads matplotlib at once. If no child can be started, the
-        job draws in this process when :meth:`submit` is called.
+        job draws in this process when :meth:`wait` is called.
 
-        ``fork=True`` (the ``quadcosim run`` command, which knows its process) makes the
-        child a fork of this process where that is safe: on Linux, with this thread the
-        only one. The fork loads no second interpreter, and what this process has
-        imported (numpy) is not imported again. Otherwise, and if the fork fails, the
-        child is a new interpreter."""
+        ``fork=True`` (the ``quadcosim run`` and ``verify`` commands, which know their
+        process) makes the child a fork of this process where that is safe: on Linux,
+        with this thread the only one. The fork loads no second interpreter, and what this
+        process has imported (numpy) is not imported again. Otherwise, and if the fork
+        fails, the child is a new interpreter."""
         if fork and _can_fork():
             try:
                 return cls(_Forked())
@@ -95,13 +96,14 @@ class FigureJob:
     def submit(self, results: Mapping, out_dir: str | Path, title: str | None = None,
                saturation: Mapping[str, float] | None = None) -> None:
         """Send the recorded columns (``{name: 1-D array}``, the same length each) and what
-        the figures need; returns at once (the child draws). Columns other than COLUMNS
-        are not sent."""
-        out = self._out = Path(out_dir)
-        self._sent = True
+        the figures need; the child draws them while this process goes on. Columns other
+        than COLUMNS are not sent. A job may be given the data of several runs, one after
+        the other (each into its own folder): the child draws them in turn."""
+        out = Path(out_dir)
         if self.proc is None:  # no child: wait() draws here
-            self._here = (results, out, title, saturation)
+            self._jobs.append((out, results, title, saturation))
             return
+        self._jobs.append((out,))
         import numpy as np
 
         names = [c for c in COLUMNS if c in results]
@@ -111,23 +113,30 @@ class FigureJob:
                 "columns": names, "rows": n}
         body = b"".join(np.ascontiguousarray(results[c], dtype=np.float64).tobytes()
                         for c in names)
-        stdin, self.proc.stdin = self.proc.stdin, None  # communicate() leaves it alone
         try:
-            stdin.write(json.dumps(head).encode() + b"\n" + body)
-            stdin.close()
+            self.proc.stdin.write(json.dumps(head).encode() + b"\n" + body)
+            self.proc.stdin.flush()
         except OSError:  # the child has died: wait() says why
             pass
 
+    @property
+    def submitted(self) -> int:
+        """Runs submitted and not yet waited for."""
+        return len(self._jobs)
+
     def wait(self, timeout: float = TIMEOUT) -> list[Path]:
-        """Wait until both PNGs are written; their paths. Raises OSError or FigureError."""
-        if not self._sent:
+        """Wait until the PNGs of every run submitted are written: their paths (fig4 and
+        fig5 of each run, in order). Raises OSError or FigureError for the first run whose
+        figures failed, once the others are written."""
+        if not self._jobs:
             raise FigureError("no data was sent to the figure process")
+        jobs, self._jobs = self._jobs, []
         if self.proc is None:
             from .plots import write_figures
 
-            results, out, title, saturation = self._here
-            return write_figures(None, out, title=title, saturation=saturation,
-                                 results=results)
+            return [p for out, results, title, saturation in jobs
+                    for p in write_figures(None, out, title=title, saturation=saturation,
+                                           results=results)]
         proc, self.proc = self.proc, None
         try:
             out, err = proc.communicate(timeout=timeout)
@@ -136,16 +145,19 @@ class FigureJob:
             proc.communicate()
             raise FigureError(f"the figure process did not finish within {timeout:g} s")\
                 from None
-        answer = _answer(out)
+        answers = _answers(out)
         if isinstance(proc, _Forked):  # one pipe for both: the child's stderr is in out
             err = out
-        if proc.returncode == 0 and answer.get("paths"):
-            return [self._out / "fig4.png", self._out / "fig5.png"]
-        if answer.get("errno") is not None:
-            raise OSError(answer["errno"], answer.get("strerror") or answer.get("error"),
-                          answer.get("filename"))
-        why = answer.get("error") or _last_line(err) or f"exit status {proc.returncode}"
-        raise FigureError(f"the figures could not be drawn: {why}")
+        for k in range(len(jobs)):
+            answer = answers[k] if k < len(answers) else {}
+            if answer.get("paths"):
+                continue
+            if answer.get("errno") is not None:
+                raise OSError(answer["errno"], answer.get("strerror") or answer.get("error"),
+                              answer.get("filename"))
+            why = answer.get("error") or _last_line(err) or f"exit status {proc.returncode}"
+            raise FigureError(f"the figures could not be drawn: {why}")
+        return [folder / f"{w}.png" for (folder,) in jobs for w in ("fig4", "fig5")]
 
     def close(self) -> None:
         """End the child if it is still running (given nothing, or not waited for)."""
@@ -270,15 +282,17 @@ class _Forked:
         return bytes(self._read), b""
 
 
-def _answer(out: bytes) -> dict:
-    for line in reversed(out.decode("utf-8", "replace").splitlines()):
+def _answers(out: bytes) -> list[dict]:
+    """The child's answers, one JSON object a job, in order (other lines: a traceback)."""
+    found = []
+    for line in out.decode("utf-8", "replace").splitlines():
         try:
             value = json.loads(line)
         except ValueError:
             continue
         if isinstance(value, dict):
-            return value
-    return {}
+            found.append(value)
+    return found
 
 
 def _last_line(err: bytes) -> str:
@@ -337,6 +351,7 @@ def _lean_matplotlib() -> None:
 
 
 def _child() -> int:
+    """Draw each job read from stdin, answering one line per job; 0 if every job drew."""
     import numpy as np
 
     _lean_matplotlib()
@@ -344,16 +359,25 @@ def _child() -> int:
 
     plots.preload()
     inp = sys.stdin.buffer
-    line = inp.readline()
-    if not line.endswith(b"\n"):  # closed with nothing to draw
-        return 0
-    head = json.loads(line)
-    n, names = int(head["rows"]), list(head["columns"])
-    body = _read_exactly(inp, 8 * n * len(names))
-    if body is None:  # the parent died while sending
-        return 0
-    table = np.frombuffer(body, dtype=np.float64).reshape(len(names), n)
-    results = {name: table[j] for j, name in enumerate(names)}
+    code = 0
+    while True:
+        line = inp.readline()
+        if not line.endswith(b"\n"):  # closed: no more jobs
+            return code
+        head = json.loads(line)
+        n, names = int(head["rows"]), list(head["columns"])
+        body = _read_exactly(inp, 8 * n * len(names))
+        if body is None:  # the parent died while sending
+            return code
+        table = np.frombuffer(body, dtype=np.float64).reshape(len(names), n)
+        answer = _draw_both({name: table[j] for j, name in enumerate(names)}, head)
+        code = code or ("error" in answer)
+        print(json.dumps(answer), flush=True)
+
+
+def _draw_both(results, head: dict) -> dict:
+    """fig4 here and fig5 in a fork of this process where ``os.fork`` exists (else one
+    after the other); the job's answer."""
     sys.stdout.flush()
     if hasattr(os, "fork"):
         r, w = os.pipe()
@@ -380,11 +404,8 @@ def _child() -> int:
         errors = [_draw("fig4", results, head), _draw("fig5", results, head)]
     failed = [e for e in errors if e]
     if failed:
-        print(json.dumps(failed[0]))
-        return 1
-    print(json.dumps({"paths": [str(Path(head["out"]) / f"{w}.png")
-                                for w in ("fig4", "fig5")]}))
-    return 0
+        return failed[0]
+    return {"paths": [str(Path(head["out"]) / f"{w}.png") for w in ("fig4", "fig5")]}
 
 
 if __name__ == "__main__":

@@ -404,25 +404,29 @@ class RunOutput:
 def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
                  realtime: float | None = None, progress: bool | None = None,
                  figures: bool | FigureJob = True, observers: list[Observer] | None = None,
-                 fmu=None) -> RunOutput:
+                 fmu=None, wait_figures: bool = True) -> RunOutput:
     """Run a scenario; with out_dir, write results.csv, summary.json and the figures.
 
     The figures are drawn by a child process started here, which loads matplotlib while
     the run goes (:mod:`quadcosim.cosim.figure_job`); ``figures`` may also be a
     :class:`FigureJob` started earlier by the caller (the caller closes it). A figure that
     cannot be drawn raises (OSError, FigureError) once results.csv and summary.json are
-    written."""
+    written. With the caller's job, ``wait_figures=False`` returns once the run's data is
+    sent: the caller waits (:meth:`FigureJob.wait`, for every run it has sent), and the
+    figures are not in the output's files."""
     own = None
     if figures is True and out_dir is not None and not scenario.connections:
         own = figures = FigureJob.start()
     try:
-        return _run(scenario, out_dir, realtime, progress, figures, observers, fmu)
+        return _run(scenario, out_dir, realtime, progress, figures, observers, fmu,
+                    wait_figures or own is not None)
     finally:
         if own is not None:
             own.close()
 
 
-def _run(scenario, out_dir, realtime, progress, figures, observers, fmu) -> RunOutput:
+def _run(scenario, out_dir, realtime, progress, figures, observers, fmu,
+         wait_figures) -> RunOutput:
     units, connections = scenario.build(fmu=fmu)
     T = scenario.simulation.T
     out = Path(out_dir) if out_dir is not None else None
@@ -469,6 +473,6 @@ def _run(scenario, out_dir, realtime, progress, figures, observers, fmu) -> RunO
         files.append(out / "results.csv")
         (out / "summary.json").write_text(summary_json(summary))
         files.append(out / "summary.json")
-        if drawing:
+        if drawing and wait_figures:
             files += figures.wait()
     return RunOutput(result, summary, recorder.data, files)

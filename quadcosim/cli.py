@@ -487,13 +487,34 @@ def _verify(args: argparse.Namespace) -> int:
     if bad:
         return 2
     checks, times = [], {}
-    for s in scenarios:
-        out = Path(args.out) / s.name if args.out else None
-        output = run_scenario(s, out, progress=False, figures=out is not None)
-        times[s.name] = output.result.wall_time
-        found = evaluate(s, output.summary)
-        checks += found
-        print(format_table(found) if found else f"----  {s.name}  (no [expect] criteria)")
+    # with --out, one figure process (a fork of this one, where that is safe) draws every
+    # scenario's figures in turn, while the next scenario runs
+    from quadcosim.cosim.figure_job import FigureError, FigureJob
+
+    figures = FigureJob.start(fork=True) if args.out else None
+    try:
+        for s in scenarios:
+            out = Path(args.out) / s.name if args.out else None
+            output = run_scenario(s, out, progress=False,
+                                  figures=figures if figures is not None else False,
+                                  wait_figures=False)
+            times[s.name] = output.result.wall_time
+            found = evaluate(s, output.summary)
+            checks += found
+            print(format_table(found) if found else f"----  {s.name}  (no [expect] criteria)")
+        drawn = True
+        if figures is not None and figures.submitted:
+            try:
+                figures.wait()
+            except OSError as e:
+                print(f"quadcosim: verify: {_os_error(e, [])}", file=sys.stderr)
+                drawn = False
+            except FigureError as e:
+                print(f"quadcosim: verify: {e}", file=sys.stderr)
+                drawn = False
+    finally:
+        if figures is not None:
+            figures.close()
     failed = sum(not c.passed for c in checks)
     print(f"{len(checks) - failed} passed, {failed} failed")
     if args.junit:
@@ -503,7 +524,7 @@ def _verify(args: argparse.Namespace) -> int:
             print(f"quadcosim: --junit {args.junit}: cannot write: {e.strerror or e}",
                   file=sys.stderr)
             return 2
-    return 1 if failed else 0
+    return 1 if failed or not drawn else 0
 
 
 def _sweep(args: argparse.Namespace) -> int:

@@ -465,6 +465,39 @@ def test_a_forked_figure_process_ends_when_its_parent_dies(data, tmp_path):
     assert not (tmp_path / "fork").exists()  # and it drew nothing
 
 
+def test_one_figure_process_draws_several_runs_in_turn(data, tmp_path):
+    """Runs sent one after the other to one job: each run's PNGs in its folder, byte for
+    byte those drawn in this process; a run whose figure cannot be written is reported
+    (the first such run), and the runs after it are still drawn."""
+    from quadcosim.cosim.figure_job import FigureJob
+
+    runs = _variants(data)
+    names = ["plain", "offset", "one point"]
+    (tmp_path / "bad" / "fig4.png").mkdir(parents=True)  # not a file that can be written
+    with FigureJob.start() as job:
+        for name in names:
+            job.submit(runs[name], tmp_path / "child" / name, title=name)
+        assert job.submitted == 3
+        paths = job.wait()
+    assert paths == [tmp_path / "child" / n / f for n in names for f in ("fig4.png",
+                                                                       "fig5.png")]
+    for name in names:
+        here = plots.write_figures(None, tmp_path / "here" / name, results=runs[name],
+                                   title=name)
+        for expected in here:
+            drawn = tmp_path / "child" / name / expected.name
+            assert drawn.read_bytes() == expected.read_bytes(), drawn
+    with FigureJob.start() as job:
+        for name, folder in (("plain", "a"), ("offset", "bad"), ("one point", "c")):
+            job.submit(runs[name], tmp_path / folder, title=name)
+        with pytest.raises(OSError) as e:
+            job.wait()
+    assert e.value.filename == str(tmp_path / "bad" / "fig4.png")
+    for folder in ("a", "c"):
+        assert png_shape(tmp_path / folder / "fig4.png") == (1000, 800)
+        assert png_shape(tmp_path / folder / "fig5.png") == (800, 800)
+
+
 def test_a_figure_process_given_nothing_is_ended_by_close():
     from quadcosim.cosim.figure_job import FigureJob
 
@@ -510,6 +543,42 @@ def test_a_run_started_without_stdout_or_stderr_writes_all_its_files(tmp_path, f
     with open(out / "results.csv", newline="") as f:
         assert len(list(csv.reader(f))) == 1 + 14 + 1
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+
+
+def test_verify_out_draws_every_scenarios_figures_and_names_one_it_cannot_write(tmp_path,
+                                                                               fmu_path):
+    """``verify --out``: one figure process for all the scenarios; each folder gets its
+    four files; a figure that cannot be written is one line and exit 1, the checks'
+    table and every other file written."""
+    scenarios = tmp_path / "s"
+    scenarios.mkdir()
+    for name in ("one", "two"):
+        text = HOVER.read_text().replace('name = "hover"', f'name = "{name}"')
+        assert f'name = "{name}"' in text
+        (scenarios / f"{name}.toml").write_text(text)
+    out = tmp_path / "o"
+
+    def verify():
+        return subprocess.run([sys.executable, "-m", "quadcosim.cli", "verify",
+                               str(scenarios), "--out", str(out)], capture_output=True,
+                              text=True, timeout=120, cwd=tmp_path)
+
+    proc = verify()
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    for name in ("one", "two"):
+        assert png_shape(out / name / "fig4.png") == (1000, 800)
+        assert png_shape(out / name / "fig5.png") == (800, 800)
+        assert json.loads((out / name / "summary.json").read_text())["status"] == "completed"
+    (out / "one" / "fig4.png").unlink()
+    (out / "one" / "fig4.png").mkdir()
+    proc = verify()
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stdout + proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"quadcosim: verify: cannot write {out / 'one' / 'fig4.png'}: Is a directory"]
+    assert proc.stdout.splitlines()[-1].endswith("passed, 0 failed")
+    assert png_shape(out / "one" / "fig5.png") == (800, 800)
+    assert png_shape(out / "two" / "fig4.png") == (1000, 800)
 
 
 def test_ctrl_c_stops_the_run_and_its_figures_are_still_drawn(tmp_path, fmu_path):
