@@ -781,9 +781,11 @@ def _only_thread() -> bool:
 def main(argv: list[str] | None = None) -> int:
     """The command: its exit status (argparse's errors exit 2 by SystemExit)."""
     args = build_parser().parse_args(argv)
-    if argv is None and args.func is _run:
-        # this process is the run: one BLAS thread (the loop's arrays are a few numbers
-        # long; numpy starts 40-50 ms faster), unless the environment says otherwise
+    runs_here = argv is None and args.func in (_run, _verify)
+    if runs_here:
+        # this process runs: one BLAS thread (the loop's arrays are a few numbers long;
+        # numpy starts 40-50 ms faster, and the figure process is forked from a process
+        # without BLAS threads), unless the environment says otherwise
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     # until a run installs its own handling (which stops it at a communication point),
     # SIGTERM ends the command as Ctrl-C does, with a message (a sweep has its own)
@@ -792,11 +794,11 @@ def main(argv: list[str] | None = None) -> int:
         old = signal.signal(signal.SIGTERM, _raise_signalled)
     try:
         code = args.func(args)
-        if argv is None and args.func is _run and not args.mavlink and _only_thread():
+        if runs_here and not getattr(args, "mavlink", None) and _only_thread():
             # the process ends here: its files are written and closed (results.csv is
-            # synced, the figure process has answered) and no other thread runs; the
-            # interpreter's teardown of every module and object (50-100 ms after a run)
-            # is left out
+            # synced, the figure process has answered, the JUnit report is written) and
+            # no other thread runs; the interpreter's teardown of every module and object
+            # (50-100 ms after a run) is left out
             for f in (sys.stdout, sys.stderr):
                 try:
                     if f is not None:  # (None: started without it)
