@@ -153,6 +153,17 @@ samples = 2000
     assert abs(np.corrcoef(x, y)[0, 1]) < 0.1  # independent streams
 
 
+def test_the_planned_overrides_are_each_values_own_text():
+    """The axes' KEY=VALUE texts, made a column at a time (floats by csvblocks' fast
+    repr), against toml_value of each run's value, one at a time: a run's key hashes
+    these texts, so a different text would invalidate finished runs."""
+    sweep = load_spec(ROOT / "scenarios" / "robustness.toml", samples=2000)
+    n_fixed = len(sweep.runs[0].overrides) - len(sweep.runs[0].values)
+    for run in sweep.runs:
+        assert run.overrides[n_fixed:] == tuple(f"{k}={toml_value(v)}"
+                                                for k, v in run.values.items())
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.floats(allow_nan=False) | st.integers(-2**63, 2**63 - 1) | st.booleans()
        | st.text(st.characters(codec="utf-8", exclude_categories=("Cs",)), max_size=20))

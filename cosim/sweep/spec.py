@@ -20,6 +20,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
+from .. import csvblocks
 from ..scenario import (
     _FMU_START,
     FolderName,
@@ -284,11 +285,12 @@ _json_str = json.encoder.encode_basestring_ascii
 
 
 def _assignments(key: str, values: list) -> list[str]:
-    """``key=value`` texts of an axis's values (as :func:`toml_value`; finite floats by
-    repr in one pass)."""
-    if all(type(v) is float for v in values) and all(map(math.isfinite, values)):
+    """``key=value`` texts of an axis's values (as :func:`toml_value`; finite floats as
+    ``repr`` writes them, made in one piece by :func:`csvblocks.rows_text`, whose text is
+    ``repr``'s, about twice as fast as ``repr`` a value)."""
+    if values and all(type(v) is float for v in values) and all(map(math.isfinite, values)):
         prefix = key + "="
-        return [prefix + r for r in map(repr, values)]
+        return [prefix + r for r in csvblocks.rows_text([values])[:-1].split(",")]
     return [f"{key}={toml_value(v)}" for v in values]
 
 
