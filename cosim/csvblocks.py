@@ -132,7 +132,10 @@ SYNC_EVERY = 1 << 20
 
 def main(path: str, ncols: int) -> int:
     fd = sys.stdin.fileno()
-    os.set_blocking(fd, False)
+    try:
+        os.set_blocking(fd, False)
+    except (AttributeError, OSError):  # where a pipe cannot be made so: reads block
+        pass
     pending = bytearray()
     unsynced = 0
     sync = getattr(os, "fdatasync", os.fsync)
