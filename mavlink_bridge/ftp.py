@@ -17,6 +17,9 @@ opcode, and the request's session and offset. Served:
   ends with a NAK EOF (as PX4 ends one), else its last packet has burst_complete = 1;
 - ListDirectory (path, offset = the entry to start from): entries "F<name>\\t<size>" and
   "D<name>", each ending with a NUL, as many as fit; EOF past the last;
+- CalcFileCRC32 (path): the ACK's data is the file's CRC32 (uint32; the CRC of PX4's
+  ``crc32part`` and of component metadata's ``fileCrc``), which MAVSDK's
+  ``are_files_identical`` compares with its local file's; no session is needed;
 - TerminateSession, ResetSessions; None (0) is ACKed;
 - every other opcode (the writes among them: the tree is read-only) is NAKed
   UnknownCommand. An unknown path is FileNotFound, an unknown session InvalidSession, a
@@ -53,6 +56,7 @@ NONE, TERMINATE, RESET, LIST = (C.MAV_FTP_OPCODE_NONE, C.MAV_FTP_OPCODE_TERMINAT
                                 C.MAV_FTP_OPCODE_LISTDIRECTORY)
 OPEN, READ, BURST = (C.MAV_FTP_OPCODE_OPENFILERO, C.MAV_FTP_OPCODE_READFILE,
                      C.MAV_FTP_OPCODE_BURSTREADFILE)
+CRC32 = C.MAV_FTP_OPCODE_CALCFILECRC  # 14
 EOF, INVALID_SESSION = C.MAV_FTP_ERR_EOF, C.MAV_FTP_ERR_INVALIDSESSION
 NOT_FOUND, UNKNOWN = C.MAV_FTP_ERR_FILENOTFOUND, C.MAV_FTP_ERR_UNKNOWNCOMMAND
 
@@ -111,6 +115,11 @@ class Server:
             return ack()
         if opcode == LIST:
             return self._list(path_of(data), offset, ack, nak)
+        if opcode == CRC32:  # no session: the file's CRC32, as PX4's crc32part makes it
+            name = path_of(data)
+            if name not in self.files:
+                return nak(NOT_FOUND)
+            return ack(struct.pack("<I", metadata.crc32(self.files[name])))
         if opcode == OPEN:
             name = path_of(data)
             if name not in self.files:

@@ -272,7 +272,7 @@ def test_every_nak(vehicle):
         a = one(v, 11, 0, op, b"/general.json")
         assert a.opcode == NAK and a.error == ERR["UnknownCommand"], (name, a)
     assert read_all(v, "/general.json") == before  # unchanged, still there
-    for op in (14, 16, 127, 128, 129, 255):  # CalcFileCRC32, and no opcode at all
+    for op in (16, 127, 128, 129, 255):  # no opcode at all
         a = one(v, 13, 0, op)
         assert a.opcode == NAK and a.error == ERR["UnknownCommand"], a
     a = one(v, 15, 0, OPEN, size=240)  # more data than a payload has
@@ -280,6 +280,23 @@ def test_every_nak(vehicle):
     a = one(v, 17, 0, LIST, b"/general.json")  # a file is no directory
     assert a.opcode == NAK and a.error == ERR["Fail"], a
     assert v.bridge.counters["failures"] == 0
+
+
+def test_calc_file_crc32_gives_each_files_crc(vehicle):
+    """CalcFileCRC32 (14): the file's CRC32 as PX4 computes it (the bitwise crc32part
+    above), without a session; an unknown path is FileNotFound. pymavlink's FTP client
+    takes the answer."""
+    from pymavlink import mavftp
+
+    reset(vehicle)
+    for name in ("/general.json", "/parameters.json"):
+        a = one(vehicle, 30, 0, 14, name.encode())
+        assert a.opcode == ACK and a.size == 4, a
+        assert struct.unpack("<I", a.data)[0] == mavlink_crc32(read_all(vehicle, name))
+    a = one(vehicle, 32, 0, 14, b"/nope.json")
+    assert a.opcode == NAK and a.error == ERR["FileNotFound"], a
+    client = mavftp.MAVFTP(_Master(vehicle), 1, 1)
+    assert client.cmd_crc(["/general.json"]).error_code == 0
 
 
 def test_sessions_are_bounded_and_numbered_as_asked(vehicle):

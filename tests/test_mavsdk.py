@@ -299,6 +299,33 @@ def test_rejected_param_set(drone, vehicle):
     assert err.value.result == ParamResult.VALUE_OUT_OF_RANGE
 
 
+# ---- FTP ----------------------------------------------------------------------------------
+def test_ftp_download_and_crc_compare(drone, vehicle, tmp_path):
+    """MAVSDK's FTP plugin downloads general.json (bursts) byte for byte, and its
+    are_files_identical, which compares MAVSDK's own CRC32 of the local file with the
+    vehicle's CalcFileCRC32, says the same file is identical and another is not."""
+    from mavsdk.asyncio.plugins.ftp import FtpAsync
+
+    from quadcosim.mavlink_bridge import ftp as served_ftp
+
+    ftp = FtpAsync(drone.system)
+    try:
+        async def download():
+            async for _ in ftp.download("/general.json", str(tmp_path), True):
+                pass
+
+        drone.run(download(), timeout=20)
+        local = tmp_path / "general.json"
+        served = served_ftp.server(vehicle.bridge).files["general.json"]
+        assert local.read_bytes() == served
+        assert drone.run(ftp.are_files_identical(str(local), "/general.json"))
+        other = tmp_path / "other.json"
+        other.write_bytes(served[:-1] + b" ")
+        assert not drone.run(ftp.are_files_identical(str(other), "/general.json"))
+    finally:
+        ftp.destroy()
+
+
 # ---- geofence and rally points ----------------------------------------------------------
 def test_geofence_and_rally_points(drone, vehicle):
     """MAVSDK's geofence plugin (polygons and circles, in its own frames) and its raw
