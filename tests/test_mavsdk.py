@@ -326,6 +326,42 @@ def test_ftp_download_and_crc_compare(drone, vehicle, tmp_path):
         ftp.destroy()
 
 
+def test_component_metadata_as_mavsdk_reads_it(drone, vehicle):
+    """MAVSDK's component-metadata plugin (COMPONENT_METADATA, general.json over FTP, the
+    parameter file by its URI) gets the parameter metadata: every parameter of the
+    vehicle, with its range. MAVSDK keeps the files it got in a cache keyed by their CRC
+    (~/.cache/mavsdk/component_metadata): a file found there is the same content."""
+    import json
+
+    from mavsdk.asyncio.plugins.component_metadata import ComponentMetadataAsync, MetadataType
+
+    cm = ComponentMetadataAsync(drone.system)
+    try:
+        drone.run(cm.request_autopilot_component())
+
+        async def parameters():
+            for _ in range(100):
+                try:
+                    data = await cm.get_metadata(1, MetadataType.PARAMETER)
+                except Exception:  # noqa: BLE001 - not there yet: MAVSDK is downloading
+                    await asyncio.sleep(0.1)
+                    continue
+                if data.json_metadata:
+                    return data.json_metadata
+                await asyncio.sleep(0.1)
+            return None
+
+        text = drone.run(parameters(), timeout=20)
+    finally:
+        cm.destroy()
+    assert text is not None, "MAVSDK did not get the parameter metadata"
+    entries = {p["name"]: p for p in json.loads(text)["parameters"]}
+    b = vehicle.bridge
+    assert set(entries) == set(b.params.order)
+    spec = b.params.specs["QC_A_Z1"]
+    assert entries["QC_A_Z1"]["min"] == spec.min and entries["QC_A_Z1"]["max"] == spec.max
+
+
 # ---- geofence and rally points ----------------------------------------------------------
 def test_geofence_and_rally_points(drone, vehicle):
     """MAVSDK's geofence plugin (polygons and circles, in its own frames) and its raw
