@@ -56,6 +56,7 @@ class ParamSpec:
 UNITS = {
     "QC_A_Z1": "1/s", "QC_A_Z2": "1/s^2", "QC_A_PSI1": "1/s", "QC_A_PSI2": "1/s^2",
     "BAT_LOW_THR": "norm", "BAT_CRIT_THR": "norm", "BAT_EMERGEN_THR": "norm",
+    "COM_ARM_BAT_MIN": "norm",
 }
 
 
@@ -167,6 +168,9 @@ def _described() -> list[ParamSpec]:
                   "Critical battery level (fraction): COM_LOW_BAT_ACT acts"),
         ParamSpec("BAT_EMERGEN_THR", REAL32, 0.05, 0.03, 0.1,
                   "Emergency battery level (fraction): it lands"),
+        ParamSpec("COM_ARM_BAT_MIN", REAL32, 0.0, 0.0, 0.9,
+                  "Minimum battery level to arm (fraction): 0, none; below "
+                  "BAT_CRIT_THR it never arms"),
         _fixed("RTL_LAND_DELAY", REAL32, 0.0, "Return: wait over home before landing [s]: 0, "
                "it lands at once"),
     ]

@@ -555,6 +555,9 @@ class VehicleUnit:
         if self.params.values["GF_ACTION"] != ACTION_NONE and \
                 not self.fence.inside(*self.position[:2]):
             return denied("Arming denied: vehicle outside geofence")  # as PX4
+        battery = self.battery_refusal()
+        if battery is not None:
+            return denied(f"Arming denied: {battery}")
         self.armed = True
         x, y, z = self.position
         if self.landed is LandedState.ON_GROUND:
@@ -1082,6 +1085,19 @@ class VehicleUnit:
             self._text(f"{what}: holding", "warning")
             self._set_mode(FlightMode.HOLD)
             self._hold_here()
+
+    def battery_refusal(self) -> str | None:
+        """Why the battery forbids arming now, or None; as PX4's battery check: at or below
+        the critical level (BAT_CRIT_THR) never, below COM_ARM_BAT_MIN (if set) not
+        either; at the low level only it warns and arms."""
+        v = self.params.values
+        if self.battery < v["BAT_CRIT_THR"]:
+            level = "emergency" if self.battery < v["BAT_EMERGEN_THR"] else "critical"
+            return f"battery {level} ({100 * self.battery:.0f} %)"
+        if v["COM_ARM_BAT_MIN"] > 0 and self.battery < v["COM_ARM_BAT_MIN"]:
+            return (f"battery {100 * self.battery:.0f} %, below COM_ARM_BAT_MIN "
+                    f"({100 * v['COM_ARM_BAT_MIN']:.0f} %)")
+        return None
 
     def _drain_battery(self, t: float, flying: bool) -> None:
         """The simulated pack: empty after QC_BAT_FLT_T seconds armed (ten times that

@@ -61,6 +61,7 @@ class Snapshot:
     home: tuple = (0.0, 0.0, 0.0)  # the vehicle's home, paper's frame
     battery: float | None = None  # the vehicle's battery left (None: no vehicle)
     orbit: tuple | None = None  # the vehicle's circle in orbit mode (Vehicle.orbit)
+    battery_ok: bool = True  # the battery allows arming (Vehicle.battery_refusal)
 
 
 #: The registry: name -> default interval [s] (0: only on request), name -> builder
@@ -111,11 +112,12 @@ class Telemetry:
         o = dict(zip(plant.OUTPUTS, plant.outputs, strict=True))
         c = dict(zip(controller.OUTPUTS, controller.outputs, strict=True))
         sat = [int(c.get(f"sat{i}_{a}", 0)) for a in ("theta", "phi") for i in range(1, 5)]
-        battery = None
+        battery, battery_ok = None, True
         if vehicle is not None:
             mode, armed, seq, home = vehicle.mode, vehicle.armed, vehicle.mission_current, \
                 vehicle.home
             landed, battery, orbit = LANDED[vehicle.landed], vehicle.battery, vehicle.orbit
+            battery_ok = vehicle.battery_refusal() is None
         else:
             mode, armed, seq, home = FlightMode.HOLD, getattr(controller, "armed", True), 0, \
                 (0.0, 0.0, 0.0)
@@ -125,7 +127,7 @@ class Telemetry:
             t, o["x"], o["y"], o["z"], o["psi"], o["theta"], o["phi"], o["vx"], o["vy"],
             o["vz"], o["p"], o["q"], o["r"], (o["w1"], o["w2"], o["w3"], o["w4"]), o["u"],
             sum(v << i for i, v in enumerate(sat[:4])), sum(v << i for i, v in enumerate(sat[4:])),
-            mode, armed, landed, seq, home, battery, orbit)
+            mode, armed, landed, seq, home, battery, orbit, battery_ok)
 
     def heartbeat(self):
         s = self.snapshot
@@ -157,8 +159,8 @@ def _sys_status(tm, s):
                | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
                | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
     healthy = sensors
-    if s.landed != mavlink.MAV_LANDED_STATE_ON_GROUND and not s.armed:
-        healthy &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK  # cannot arm in the air
+    if not s.armed and (s.landed != mavlink.MAV_LANDED_STATE_ON_GROUND or not s.battery_ok):
+        healthy &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK  # cannot arm: in the air, battery
     volt, rem = tm.battery()
     return [mavlink.MAVLink_sys_status_message(sensors, sensors, healthy, 200,
                                                int(volt * 1000), int(s.u * 1.5 * 100), rem,

@@ -495,6 +495,50 @@ mode = "manual"
     assert f.pending[3].result.accepted and f.vehicle.armed
 
 
+@pytest.mark.parametrize(("left", "minimum", "reason"), [
+    (0.10, 0.0, None),  # low (below BAT_LOW_THR 0.15) only: PX4 warns and arms
+    (0.06, 0.0, "Arming denied: battery critical (6 %)"),  # below BAT_CRIT_THR 0.07
+    (0.04, 0.0, "Arming denied: battery emergency (4 %)"),  # below BAT_EMERGEN_THR 0.05
+    (0.40, 0.5, "Arming denied: battery 40 %, below COM_ARM_BAT_MIN (50 %)"),
+    (0.60, 0.5, None),
+])
+def test_arming_wants_the_battery_as_px4s_battery_check_does(fmu_path, left, minimum,
+                                                             reason):
+    """PX4's batteryCheck: disarmed at or below the critical level, arming is refused;
+    at the low level it is a warning only; COM_ARM_BAT_MIN, if set, is a floor of its
+    own. SYS_STATUS's pre-arm bit says so before the attempt."""
+    from quadcosim.mavlink_bridge import streams
+
+    f = Flight('[[script]]\ntime = 0.1\ncommand = "mode"\nmode = "hold"\n', fmu_path,
+               stop_time=2.0)
+
+    def drained(v):
+        v.battery = left
+        assert v.params.set("COM_ARM_BAT_MIN", minimum) is None
+
+    f.call(0.2, drained)
+    ready = []
+    f.call(0.9, lambda v: ready.append(v.battery_refusal() is None))
+    f.at(1.0, "arm")
+    f.run()
+    result = f.pending[0].result
+    assert (result.accepted, result.reason) == ((True, "") if reason is None
+                                                 else (False, reason))
+    assert f.vehicle.armed is (reason is None)
+    assert ready == [reason is None]
+    snap = streams.Snapshot(battery=left, battery_ok=reason is None)
+    (status,) = streams.BUILDERS["SYS_STATUS"](_Telemetry(), snap)
+    assert bool(status.onboard_control_sensors_health
+                & streams.mavlink.MAV_SYS_STATUS_PREARM_CHECK) is (reason is None)
+
+
+class _Telemetry:
+    """What the SYS_STATUS builder asks of its telemetry: the battery's volts and %."""
+
+    def battery(self):
+        return 11.0, 50
+
+
 @pytest.mark.parametrize("clockwise", [True, False])
 def test_orbit_flies_to_the_circle_then_rounds_it(clockwise, fmu_path):
     f = Flight(UP, fmu_path, stop_time=30.0)
