@@ -1029,24 +1029,21 @@ class VehicleUnit:
                 self._ref = target
         elif descending:
             if on_ground:
-                # COM_DISARM_LAND > 0: disarmed once on the ground that long; else landed
-                # after LAND_DETECT_S, and armed still
-                if self._ground_since is None:
-                    self._ground_since = t
-                held, delay = t - self._ground_since, self.params.values["COM_DISARM_LAND"]
-                if delay > 0 and held >= delay:
-                    self.landed = LandedState.ON_GROUND
-                    self._disarm("Landing detected, disarmed")
-                    self._set_mode(FlightMode.HOLD)
-                elif delay <= 0 and held >= LAND_DETECT_S:
-                    self.landed = LandedState.ON_GROUND
-                    self._ground_since = None
-                    self._text("Landing detected")
+                if self._touched_down(t):
                     self._set_mode(FlightMode.HOLD)
             else:
                 self._ground_since = None
         elif self.armed and self.landed is not LandedState.TAKEOFF:
-            self.landed = LandedState.ON_GROUND if on_ground else LandedState.IN_AIR
+            if not on_ground:
+                self.landed = LandedState.IN_AIR
+                self._ground_since = None
+            elif self.landed is LandedState.IN_AIR:
+                # down after a flight in any other mode (a manual landing, a hold or a go
+                # to at the ground): landed, and disarmed, as after a descent (PX4's land
+                # detector acts in every mode); the mode stays
+                self._touched_down(t)
+            else:
+                self.landed = LandedState.ON_GROUND
         if self.mode is FlightMode.MISSION:
             self._mission_progress()
         elif self.mode is FlightMode.RTL:
@@ -1063,6 +1060,25 @@ class VehicleUnit:
             self._check_fence(x, y, z)
         if self.mode in MANUAL_MODES:
             self._manual_inputs(t)
+
+    def _touched_down(self, t: float) -> bool:
+        """On the ground at t (below GROUND_Z, slower than GROUND_VZ): landed once that
+        has lasted COM_DISARM_LAND seconds, and disarmed ("Landing detected, disarmed"),
+        or, COM_DISARM_LAND 0 or less, once it has lasted LAND_DETECT_S, armed still
+        ("Landing detected"). True when it has landed."""
+        if self._ground_since is None:
+            self._ground_since = t
+        held, delay = t - self._ground_since, self.params.values["COM_DISARM_LAND"]
+        if delay > 0 and held >= delay:
+            self.landed = LandedState.ON_GROUND
+            self._disarm("Landing detected, disarmed")
+            return True
+        if delay <= 0 and held >= LAND_DETECT_S:
+            self.landed = LandedState.ON_GROUND
+            self._ground_since = None
+            self._text("Landing detected")
+            return True
+        return False
 
     def _failsafe(self, action: int, what: str) -> None:
         """Take a failsafe action (PX4's GF_ACTION numbering), with its text."""

@@ -495,6 +495,40 @@ mode = "manual"
     assert f.pending[3].result.accepted and f.vehicle.armed
 
 
+@pytest.mark.parametrize("delay", [1.0, 0.0])
+def test_a_manual_landing_is_detected_and_disarms_as_a_descent_does(fmu_path, delay):
+    """Flown down with the stick in manual mode: on the ground COM_DISARM_LAND seconds
+    (PX4's land detector, in every mode), then landed and disarmed, the mode kept; with
+    COM_DISARM_LAND 0, landed after LAND_DETECT_S and armed still."""
+    from quadcosim.cosim.vehicle import GROUND_Z, LAND_DETECT_S
+
+    text = UP + f"""
+[[script]]
+time = 5.0
+command = "mode"
+mode = "manual"
+
+[params]
+COM_DISARM_LAND = {delay}
+"""
+    f = Flight(text, fmu_path, stop_time=16.0)
+    _stick(f, 5.0, 16.0, z=300)  # below hover thrust: down
+    f.run()
+    d = f.d
+    flew = next(k for k, z in enumerate(d["z"]) if z > 0.3)
+    down = next(k for k in range(flew, len(d["z"])) if d["z"][k] < GROUND_Z)
+    armed_until = max(k for k, a in enumerate(d["armed"]) if a)
+    assert f.vehicle.mode is FlightMode.MANUAL
+    if delay > 0:
+        assert not f.vehicle.armed and "Landing detected, disarmed" in f.texts()
+        assert (armed_until - down) * T >= delay - 2 * T
+        assert (armed_until - down) * T <= delay + 0.5
+    else:
+        assert f.vehicle.armed and "Landing detected" in f.texts()
+        assert f.text_time("Landing detected") - down * T >= LAND_DETECT_S - 2 * T
+    assert f.vehicle.landed is LandedState.ON_GROUND
+
+
 @pytest.mark.parametrize(("left", "minimum", "reason"), [
     (0.10, 0.0, None),  # low (below BAT_LOW_THR 0.15) only: PX4 warns and arms
     (0.06, 0.0, "Arming denied: battery critical (6 %)"),  # below BAT_CRIT_THR 0.07
