@@ -184,55 +184,70 @@ def _new_figure(size: tuple[float, float], nrows: int, layout: Mapping[str, floa
     return fig, axes
 
 
-def _time_grid(fig, axes) -> None:
-    """The bottom panel's time ticks as a grid line and tick marks in the panels above it:
-    in each, one line through every tick (the grid's style, under the data, as an axis's
-    grid is) and one line of tick marks along its bottom edge (outside the panel, drawn
-    where the axis would draw them). The PNGs are pixel for pixel those of matplotlib's
-    own shared time axis, which the tests check."""
-    import matplotlib as mpl
-    from matplotlib.lines import TICKDOWN, Line2D
-
-    bottom = axes[-1]
-    lo, hi = sorted(bottom.get_xlim())
+def _in_view(locs, lim) -> list[float]:
+    """The tick locations within the axis's limits (to a 1e-10 of their span)."""
+    lo, hi = sorted(lim)
     eps = 1e-10 * (hi - lo)
-    locs = np.array([x for x in bottom.xaxis.get_majorticklocs() if lo - eps <= x <= hi + eps])
-    if not locs.size:
-        return
+    return [v for v in locs if lo - eps <= v <= hi + eps]
+
+
+def _tick_lines(ax, locs, which: str, name: str) -> None:
+    """Ticks at ``locs`` on ax's x or y axis (``which``) as two artists: one grid line
+    through them all (the grid's style) and one line of their tick marks along the
+    axes' bottom or left edge, both in the axes where the axis would draw them (zorder
+    1.5: above the axes' face, under the data's lines, the spines and the titles), the
+    marks outside the axes and not clipped; gids "<name> grid", "<name> ticks"."""
+    import matplotlib as mpl
+    from matplotlib.lines import TICKDOWN, TICKLEFT, Line2D
+
     rc = mpl.rcParams
-    gx = np.repeat(locs, 3)
-    gy = np.tile([0.0, 1.0, np.nan], locs.size)
+    locs = np.asarray(locs, dtype=float)
+    along, across = np.repeat(locs, 3), np.tile([0.0, 1.0, np.nan], locs.size)
+    edge = np.zeros_like(locs)
+    if which == "x":
+        tr, grid, marks, marker = ax.get_xaxis_transform(), (along, across), (locs, edge), \
+            TICKDOWN
+    else:
+        tr, grid, marks, marker = ax.get_yaxis_transform(), (across, along), (edge, locs), \
+            TICKLEFT
+    ax.add_artist(Line2D(*grid, transform=tr, color=rc["grid.color"],
+                         linestyle=rc["grid.linestyle"], zorder=1.5, gid=f"{name} grid",
+                         **_GRID))
+    ax.add_artist(Line2D(*marks, transform=tr, linestyle="None", marker=marker,
+                         markersize=rc[f"{which}tick.major.size"],
+                         markeredgewidth=rc[f"{which}tick.major.width"],
+                         color=rc[f"{which}tick.color"], gid=f"{name} ticks", zorder=1.5,
+                         clip_on=False))
+
+
+def _time_grid(axes) -> None:
+    """The bottom panel's time ticks as a grid line and tick marks in the panels above it
+    (:func:`_tick_lines`). The PNGs are pixel for pixel those of matplotlib's own shared
+    time axis, which the tests check."""
+    bottom = axes[-1]
+    locs = _in_view(bottom.xaxis.get_majorticklocs(), bottom.get_xlim())
+    if not locs:
+        return
     for ax in axes[:-1]:
-        tr = ax.get_xaxis_transform()
-        ax.add_artist(Line2D(gx, gy, transform=tr, color=rc["grid.color"],
-                             linestyle=rc["grid.linestyle"], zorder=1.5, gid="time grid",
-                             **_GRID))
-        ax.add_artist(Line2D(locs, np.zeros_like(locs), transform=tr, linestyle="None",
-                             marker=TICKDOWN, markersize=rc["xtick.major.size"],
-                             markeredgewidth=rc["xtick.major.width"],
-                             color=rc["xtick.color"], gid="time ticks", zorder=1.5,
-                             clip_on=False))
+        _tick_lines(ax, locs, "x", "time")
 
 
 def _value_ticks(fig, ax) -> None:
     """The y axis's ticks, as matplotlib would draw them, made of one grid line, one line
-    of tick marks and a text per label, instead of five artists per tick (matplotlib
-    builds a tick of two marks, a grid line and two labels; the y ticks were about a
-    third of a figure's drawing). The ticks are those of the axis's locator and formatter
-    at the axes' final limits, placed as matplotlib places them (the labels ``size + pad``
-    points left of the axes, the formatter's offset, if any, above the axes' top left);
-    the PNGs are pixel for pixel those that matplotlib's own ticks draw, which the tests
-    check. Called once the axes' data and limits are final."""
+    of tick marks (:func:`_tick_lines`) and a text per label, instead of five artists per
+    tick (matplotlib builds a tick of two marks, a grid line and two labels; the y ticks
+    were about a third of a figure's drawing). The ticks are those of the axis's locator
+    and formatter at the axes' final limits, placed as matplotlib places them (the labels
+    ``size + pad`` points left of the axes, the formatter's offset, if any, above the
+    axes' top left); the PNGs are pixel for pixel those that matplotlib's own ticks draw,
+    which the tests check. Called once the axes' data and limits are final."""
     import matplotlib as mpl
-    from matplotlib.lines import TICKLEFT, Line2D
     from matplotlib.text import Text
     from matplotlib.ticker import NullFormatter, NullLocator
     from matplotlib.transforms import offset_copy
 
-    lo, hi = sorted(ax.get_ylim())
-    eps = 1e-10 * (hi - lo)
     yaxis = ax.yaxis
-    locs = [y for y in yaxis.get_majorticklocs() if lo - eps <= y <= hi + eps]
+    locs = _in_view(yaxis.get_majorticklocs(), ax.get_ylim())
     formatter = yaxis.get_major_formatter()
     labels = formatter.format_ticks(locs)
     offset = formatter.get_offset() if locs else ""
@@ -240,22 +255,13 @@ def _value_ticks(fig, ax) -> None:
     yaxis.set_major_formatter(NullFormatter())
     if not locs:
         return
+    _tick_lines(ax, locs, "y", "value")
     rc = mpl.rcParams
-    tr = ax.get_yaxis_transform()
-    ax.add_artist(Line2D(np.tile([0.0, 1.0, np.nan], len(locs)), np.repeat(locs, 3),
-                         transform=tr, color=rc["grid.color"],
-                         linestyle=rc["grid.linestyle"], zorder=1.5, gid="value grid",
-                         **_GRID))
-    # in the axes, where its axis would be drawn (zorder 1.5: above the grid, under the
-    # data's lines, the spines and the titles), and not clipped to the axes
-    axis = {"zorder": 1.5, "clip_on": False}
-    ax.add_artist(Line2D(np.zeros(len(locs)), locs, transform=tr, linestyle="None",
-                         marker=TICKLEFT, markersize=rc["ytick.major.size"],
-                         markeredgewidth=rc["ytick.major.width"], color=rc["ytick.color"],
-                         gid="value ticks", **axis))
-    text = {"fontsize": rc["ytick.labelsize"], "color": rc["ytick.color"], **axis}
-    at = offset_copy(tr, fig=fig, x=-(rc["ytick.major.size"] + rc["ytick.major.pad"]),
-                     units="points")
+    # drawn as the tick marks are (zorder 1.5, not clipped)
+    text = {"fontsize": rc["ytick.labelsize"], "color": rc["ytick.color"], "zorder": 1.5,
+            "clip_on": False}
+    at = offset_copy(ax.get_yaxis_transform(), fig=fig,
+                     x=-(rc["ytick.major.size"] + rc["ytick.major.pad"]), units="points")
     for y, label in zip(locs, labels, strict=True):
         ax.add_artist(Text(0.0, y, label, transform=at, ha="right", va="center_baseline",
                            gid="tick label", **text))
@@ -272,7 +278,7 @@ def _finish(fig, axes, t, n: int, title: str) -> None:
         title += " - no data"
     elif n > 1 and t[-1] > t[0]:
         axes[0].set_xlim(t[0], t[-1])
-    _time_grid(fig, axes)
+    _time_grid(axes)
     for ax in axes:
         _value_ticks(fig, ax)
     fig.suptitle(title, y=0.985)

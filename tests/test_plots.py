@@ -367,7 +367,7 @@ def test_the_time_ticks_above_the_bottom_panel_are_pixel_for_pixel_matplotlibs_o
         return fig, axes
 
     monkeypatch.setattr(plots, "_new_figure", shared_axis_figure)
-    monkeypatch.setattr(plots, "_time_grid", lambda fig, axes: None)
+    monkeypatch.setattr(plots, "_time_grid", lambda axes: None)
     differ = np.argwhere((ours != pixels()).any(axis=2))
     assert not differ.size, f"{len(differ)} pixels differ, e.g. at {differ[:3]}"
 
