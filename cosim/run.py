@@ -79,11 +79,9 @@ class Recorder(Observer):
 
     ``background=True`` (a run as fast as possible) hands the blocks to a helper process
     that turns them into text and appends them, on another processor: the text of the
-    floats leaves the loop. The helper is started once the run has recorded
-    ``background_after`` rows (the rows before are written here, as without it): its
-    start costs a process's start and imports, more than the text of a short run (a
-    20 s flight's 281 rows take about 2 ms), and a short run's other processor is
-    better left to the figures. The file is the same; ``on_stop`` returns when it is
+    floats leaves the loop. The helper starts with the run (:func:`run_recorder` asks
+    for it in long runs only: its start costs a process's start and imports, more than
+    the text of a short run). The file is the same; ``on_stop`` returns when it is
     complete. The helper runs in a session of its own (Ctrl-C at the terminal does not
     reach it) and, if the recording process dies, still writes every block it received.
     Without ``background`` (paced, live sessions), each block is on disk when ``on_step``
@@ -92,23 +90,16 @@ class Recorder(Observer):
 
     #: rows gathered before a block is made when nothing asks for an earlier flush
     BLOCK = 512
-    #: rows written in this process before a background helper takes over (about 7 ms
-    #: of text, 73 s of flight at the paper's T)
-    BACKGROUND_AFTER = 1024
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
-                 flush_every: int = 1, keep: bool = True, background: bool = False,
-                 background_after: int | None = None):
+                 flush_every: int = 1, keep: bool = True, background: bool = False):
         self.path = path
         self.keep = keep  # False: the file only (a long live session's memory stays flat)
         self.columns = columns
         self.flush_every = max(1, int(flush_every))
         self.background = background
-        self.background_after = max(0, int(self.BACKGROUND_AFTER if background_after is None
-                                            else background_after))
-        self._written = 0  # rows written to the file in this process
-        #: rows written here before the helper took over (None: no helper wrote)
-        self.handed_over_at: int | None = None
+        #: whether the helper process writes the text (False: this process does)
+        self.helper_started = False
         self._file = None
         self._writer: subprocess.Popen | None = None
         self._whole: list[list[float]] = []  # the lists gathered whole at each point
@@ -155,19 +146,17 @@ class Recorder(Observer):
         self._flat, self._blocks, self._lists = [], [], None
         self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
         self._limit = self._every * self._width
-        self._written, self.handed_over_at = 0, None
-        self._helper = self.background  # a helper is still to be started
+        self.helper_started = False
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "w", newline="")  # noqa: SIM115
             csv.writer(self._file).writerow(["time", *self.columns])
             self._file.flush()
-            if self._helper and self.background_after == 0:
+            if self.background:
                 self._start_writer()
 
     def _start_writer(self) -> None:
         """Hand the file to the helper (it appends); without one, text stays here."""
-        self._helper = False
         try:
             self._writer = subprocess.Popen(
                 [sys.executable, "-I", csvblocks.__file__, str(self.path),
@@ -179,7 +168,7 @@ class Recorder(Observer):
         _large_pipe(self._writer.stdin)
         self._file.close()
         self._file = None
-        self.handed_over_at = self._written
+        self.helper_started = True
 
     def on_step(self, master: Master, k: int, t: float) -> None:
         flat = self._flat
@@ -211,9 +200,6 @@ class Recorder(Observer):
         elif self._file is not None:
             self._file.write(format_rows(block))
             self._file.flush()
-            self._written += len(block)
-            if self._helper and self._written >= self.background_after:
-                self._start_writer()
         if self.keep:
             self._blocks.append(block)
             self._lists = None
@@ -274,8 +260,7 @@ def run_recorder(path: Path | None, columns: dict[str, str], realtime: float | N
     if realtime:
         return Recorder(path, columns=columns, flush_every=1)
     long = n_steps is None or n_steps >= LONG_RUN
-    return Recorder(path, columns=columns, flush_every=50, background=long,
-                    background_after=0)
+    return Recorder(path, columns=columns, flush_every=50, background=long)
 
 
 class Progress(Observer):

@@ -45,17 +45,14 @@ class RowWriter(Observer):
         self.f.close()
 
 
-#: how a test's run writes its text: here (False), by the helper from the start (0), or
-#: here for the first 100 rows and then by the helper (100: the hand-over mid-run)
-BACKGROUND = [False, 0, 100]
+#: how a test's run writes its text: here (False), or by the helper (True)
+BACKGROUND = [False, True]
 
 
 def _run(name, tmp_path, *overrides, stop_time=None, flush_every=50, background=False):
     s = load(SCENARIOS / f"{name}.toml", list(overrides), stop_time=stop_time)
     units, conns = s.build()
-    rec = Recorder(tmp_path / "results.csv", flush_every=flush_every,
-                   background=background is not False,
-                   background_after=background if background is not False else None)
+    rec = Recorder(tmp_path / "results.csv", flush_every=flush_every, background=background)
     ref = RowWriter(tmp_path / "rows.csv")
     master = Master(units, conns, step=s.simulation.T, observers=[rec, ref])
     result = master.run(s.simulation.n_steps, script=s.script_runner(s.simulation.T))
@@ -84,14 +81,13 @@ def runs(tmp_path_factory):
 @pytest.mark.parametrize(("name", "overrides"), CASES)
 def test_results_csv_is_byte_identical_to_a_row_by_row_writer(tmp_path, name, overrides,
                                                               background, runs):
-    if background is not False:
-        _, rec, ref, result = _run(name, tmp_path, *overrides, background=background)
+    if background:
+        _, rec, ref, result = _run(name, tmp_path, *overrides, background=True)
     else:
         _, rec, ref, result = runs(name, overrides)
         tmp_path = rec.path.parent
     assert rec._writer is None  # the helper, if any, has finished
-    # the helper wrote from the row asked for on (the first block's end at or after it)
-    assert rec.handed_over_at == (None if background is False else -(-background // 50) * 50)
+    assert rec.helper_started is background  # the helper wrote the file, if asked to
     assert result.status == "completed"
     new, old = (tmp_path / "results.csv").read_bytes(), (tmp_path / "rows.csv").read_bytes()
     assert new.count(b"\n") == result.steps + 2  # header + points 0..n
@@ -275,7 +271,7 @@ class Die(Observer):
             os.kill(os.getpid(), 9)
 
 rec = Recorder(Path(sys.argv[1]), columns={"a": "counter.a", "b": "counter.b"},
-               flush_every=64, background=True, background_after=0)
+               flush_every=64, background=True)
 Master([Counter()], [], step=0.5, observers=[rec, Die()]).run(5000)
 """
 
@@ -315,4 +311,4 @@ def test_a_run_writes_its_text_where_its_pace_and_length_ask(tmp_path):
         assert not run_recorder(path, COLUMNS, None, n).background
     for n in (LONG_RUN, None):  # None: until stopped
         long = run_recorder(path, COLUMNS, None, n)
-        assert long.background and long.background_after == 0
+        assert long.background
