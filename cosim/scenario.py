@@ -474,6 +474,13 @@ class RallySection(_Strict):
 
     points: list[RallyPointSection] = Field(min_length=1)
 
+    @model_validator(mode="after")
+    def _points(self):  # the vehicle's own reason (each coordinate within, not both)
+        why = veh.rally_problem(self.build())
+        if why:
+            raise ValueError(why)
+        return self
+
     def build(self) -> list[tuple[float, float, float]]:
         return [(p.x, p.y, p.z) for p in self.points]
 

@@ -1072,6 +1072,8 @@ BAD_FENCE = [
     ("[rally]\npoints = [{ x = 1.0, z = 1.0 }]", "missing key 'rally.points.0.y'"),
     ("[rally]\npoints = [{ x = 1.0, y = 0.0, z = -1.0 }]",
      "key 'rally.points.0.z': Input should be greater than or equal to 0 (got -1.0)"),
+    ("[rally]\npoints = [{ x = 1.0, y = 0.0 }, { x = 800, y = 800 }]",  # each within
+     "key 'rally': rally point 1: out of range"),
     ("[params]\nRTL_TYPE = 2", "key 'params': RTL_TYPE: 2 is outside [0, 1]"),
     ("[params]\nCOM_DISARM_LAND = 30", "key 'params': COM_DISARM_LAND: 30 is outside"),
     ("[params]\nCOM_LOW_BAT_ACT = 1", "key 'params': COM_LOW_BAT_ACT: 1 is not one of 0, 2, 3"),
