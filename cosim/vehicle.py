@@ -53,6 +53,9 @@ TAKEOFF_MIN, TAKEOFF_MAX = 0.05, 20.0
 GROUND_Z, GROUND_VZ = 0.01, 0.05
 #: ... for COM_DISARM_LAND (then disarmed), or, if that is 0 or less, this long [s]
 LAND_DETECT_S = 1.0
+#: The battery's levels by index (Vehicle._battery_level_now): none, then BAT_LOW_THR,
+#: BAT_CRIT_THR, BAT_EMERGEN_THR passed
+BATTERY_LEVELS = ("fine", "low", "critical", "emergency")
 #: A takeoff (and the climb of a return) is complete within this of its altitude [m]
 ALT_REACHED = 0.05
 #: A return descends once above home and slower than this horizontally [m/s]
@@ -1069,16 +1072,15 @@ class VehicleUnit:
         if self._ground_since is None:
             self._ground_since = t
         held, delay = t - self._ground_since, self.params.values["COM_DISARM_LAND"]
-        if delay > 0 and held >= delay:
-            self.landed = LandedState.ON_GROUND
+        if held < (delay if delay > 0 else LAND_DETECT_S):
+            return False
+        self.landed = LandedState.ON_GROUND
+        self._ground_since = None
+        if delay > 0:
             self._disarm("Landing detected, disarmed")
-            return True
-        if delay <= 0 and held >= LAND_DETECT_S:
-            self.landed = LandedState.ON_GROUND
-            self._ground_since = None
+        else:
             self._text("Landing detected")
-            return True
-        return False
+        return True
 
     def _failsafe(self, action: int, what: str) -> None:
         """Take a failsafe action (PX4's GF_ACTION numbering), with its text."""
@@ -1102,14 +1104,21 @@ class VehicleUnit:
             self._set_mode(FlightMode.HOLD)
             self._hold_here()
 
+    def _battery_level_now(self) -> int:
+        """The battery's level (an index of BATTERY_LEVELS): below BAT_EMERGEN_THR 3,
+        below BAT_CRIT_THR 2, below BAT_LOW_THR 1, else 0."""
+        v, b = self.params.values, self.battery
+        return 3 if b < v["BAT_EMERGEN_THR"] else 2 if b < v["BAT_CRIT_THR"] else \
+            1 if b < v["BAT_LOW_THR"] else 0
+
     def battery_refusal(self) -> str | None:
         """Why the battery forbids arming now, or None; as PX4's battery check: at or below
         the critical level (BAT_CRIT_THR) never, below COM_ARM_BAT_MIN (if set) not
         either; at the low level only it warns and arms."""
         v = self.params.values
-        if self.battery < v["BAT_CRIT_THR"]:
-            level = "emergency" if self.battery < v["BAT_EMERGEN_THR"] else "critical"
-            return f"battery {level} ({100 * self.battery:.0f} %)"
+        level = self._battery_level_now()
+        if level >= 2:
+            return f"battery {BATTERY_LEVELS[level]} ({100 * self.battery:.0f} %)"
         if v["COM_ARM_BAT_MIN"] > 0 and self.battery < v["COM_ARM_BAT_MIN"]:
             return (f"battery {100 * self.battery:.0f} %, below COM_ARM_BAT_MIN "
                     f"({100 * v['COM_ARM_BAT_MIN']:.0f} %)")
@@ -1126,13 +1135,11 @@ class VehicleUnit:
             self.battery = max(0.0, self.battery - (t - self._battery_t) * rate
                                / v["QC_BAT_FLT_T"])
         self._battery_t = t
-        b = self.battery
-        level = 3 if b < v["BAT_EMERGEN_THR"] else 2 if b < v["BAT_CRIT_THR"] else \
-            1 if b < v["BAT_LOW_THR"] else 0
+        level = self._battery_level_now()
         if level <= self._battery_level:
             return
         self._battery_level = level
-        what = f"Battery {('low', 'critical', 'emergency')[level - 1]}"
+        what = f"Battery {BATTERY_LEVELS[level]}"
         act = int(v["COM_LOW_BAT_ACT"])
         if level == 1 or act == 0 or not flying:
             self._text(what, "warning")
