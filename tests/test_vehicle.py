@@ -551,26 +551,25 @@ def test_arming_wants_the_battery_as_px4s_battery_check_does(fmu_path, left, min
         assert v.params.set("COM_ARM_BAT_MIN", minimum) is None
 
     f.call(0.2, drained)
-    ready = []
-    f.call(0.9, lambda v: ready.append(v.battery_refusal() is None))
+    # before the attempt: the bridge's telemetry of the vehicle as it is, and its SYS_STATUS
+    statuses = []
+
+    def status(v):
+        tm = streams.Telemetry((47.0, 8.0, 400.0), 12, 1000.0, 10.0)
+        tm.update(0.9, f.units["plant"], f.controller, v)
+        statuses.extend(tm.messages("SYS_STATUS"))
+
+    f.call(0.9, status)
     f.at(1.0, "arm")
     f.run()
     result = f.pending[0].result
     assert (result.accepted, result.reason) == ((True, "") if reason is None
                                                  else (False, reason))
     assert f.vehicle.armed is (reason is None)
-    assert ready == [reason is None]
-    snap = streams.Snapshot(battery=left, battery_ok=reason is None)
-    (status,) = streams.BUILDERS["SYS_STATUS"](_Telemetry(), snap)
-    assert bool(status.onboard_control_sensors_health
+    (sys_status,) = statuses
+    assert sys_status.battery_remaining == round(100 * left)
+    assert bool(sys_status.onboard_control_sensors_health
                 & streams.mavlink.MAV_SYS_STATUS_PREARM_CHECK) is (reason is None)
-
-
-class _Telemetry:
-    """What the SYS_STATUS builder asks of its telemetry: the battery's volts and %."""
-
-    def battery(self):
-        return 11.0, 50
 
 
 @pytest.mark.parametrize("clockwise", [True, False])
