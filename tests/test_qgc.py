@@ -15,6 +15,9 @@ from qgc import FACT_TYPES, MISSION, PX4_CUSTOM, QGC, QGCError
 
 from vehicle import served
 
+#: CURRENT_MODE's message id
+CURRENT_MODE_ID = 436
+
 REALTIME = 6.0
 TAKEOFF_ALT = 1.0  # m above home, the takeoff slider's value
 ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
@@ -92,12 +95,17 @@ def test_qgc_connects_and_flies_the_fly_view(tmp_path):
             q.disarm()
             q.wait("disarmed", lambda tm: not tm.armed, 3.0)
 
-            # Takeoff: NAV_TAKEOFF, then the arming it triggers
+            # Takeoff: NAV_TAKEOFF, then the arming it triggers. The Takeoff mode may come
+            # and go between two heartbeats: CURRENT_MODE, sent at each change, says so
+            changes: list = []
+            q._watched[CURRENT_MODE_ID] = changes
             q.takeoff(TAKEOFF_ALT)
             q.wait("armed by takeoff", lambda tm: tm.armed, 3.0)
-            q.wait("Takeoff mode", lambda tm: q.flight_mode in ("Takeoff", "Hold"), 3.0)
             q.wait("takeoff altitude", lambda tm: abs(tm.alt_rel - TAKEOFF_ALT) < 0.05, 30.0)
             q.wait("Hold after takeoff", lambda tm: q.flight_mode == "Hold", 10.0)
+            del q._watched[CURRENT_MODE_ID]
+            seen = [m.custom_mode for m in changes]
+            assert PX4_CUSTOM["Takeoff"] in seen, seen
             q.wait("Flying", lambda tm: q.main_status() == "Flying", 3.0)
             n0, e0, _ = _settled(q, 0.3)
 
