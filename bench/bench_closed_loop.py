@@ -202,7 +202,7 @@ def bare_cpu(fmu: str, cmds) -> float:
 
 def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
     """Seconds of the one-off work of a run."""
-    from fmpy import read_model_description
+    from quadcosim.fmu.plant import identity
 
     out = {}
     t0 = time.perf_counter()
@@ -222,7 +222,7 @@ def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
     out["build_fmu"] = time.perf_counter() - t0
     xml = str(unpacked(fmu) / "modelDescription.xml")
     t0 = time.perf_counter()
-    read_model_description(xml)
+    identity(xml)
     out["md"] = time.perf_counter() - t0
     return out
 
@@ -520,7 +520,7 @@ def main(argv: list[str] | None = None) -> int:
     rule = _section("3. one-off setup", "best ms", "median ms")
     for key, what in (("setup", "PlantUnit.setup: FMU instantiation + initialization"),
                       ("build_fmu", "  of which build_fmu() (cache lookup: source hash)"),
-                      ("md", "  of which fmpy.read_model_description (XML)"),
+                      ("md", "  of which the guid and model identifier (XML, identity)"),
                       ("terminate", "PlantUnit.terminate"),
                       ("build", "scenario load + build (TOML, pydantic, units)")):
         b, m = _bm([s[key] for s in r["setup"]])

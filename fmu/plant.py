@@ -68,13 +68,14 @@ def identity(model_description: str | os.PathLike) -> tuple[str, str]:
     import xml.etree.ElementTree as ET
 
     guid = None
-    for _, el in ET.iterparse(os.fspath(model_description), events=("start",)):
-        if el.tag == "fmiModelDescription":
-            guid = el.get("guid")
-        elif el.tag == "CoSimulation":
-            if guid is None or not el.get("modelIdentifier"):
-                break
-            return guid, el.get("modelIdentifier")
+    with open(model_description, "rb") as f:  # closed on the early return too
+        for _, el in ET.iterparse(f, events=("start",)):
+            if el.tag == "fmiModelDescription":
+                guid = el.get("guid")
+            elif el.tag == "CoSimulation":
+                if guid is None or not el.get("modelIdentifier"):
+                    break
+                return guid, el.get("modelIdentifier")
     raise ValueError(f"{model_description}: not an FMI 2.0 Co-Simulation model description "
                      "(no guid or CoSimulation modelIdentifier)")
 
