@@ -71,8 +71,8 @@ class Recorder(Observer):
 
     Each communication point appends the time and the output (or input) lists of the
     recorded units to one flat list of floats; every ``flush_every`` rows the rows
-    gathered are turned into one float64 block (one conversion, then the columns picked
-    with one numpy index), written to the file as CSV text in one piece and flushed (and
+    gathered are turned into one float64 block (packed with ``struct``, then the columns
+    picked with one numpy index), written to the file as CSV text in one piece and flushed (and
     at the end, whatever the end). ``keep=False`` keeps nothing once written (a long live
     session's memory stays flat). The values are the units' floats: a row of results.csv
     reads back to exactly what the units output at that point.
