@@ -123,3 +123,15 @@ def start_run(tmp_path, scenario, *extra, figures=False, own_session=False):
         proc.kill()
         pytest.fail("the run did not start within 60 s")
     return proc, out
+
+
+def mavlink_crc32(data: bytes) -> int:
+    """The CRC32 of PX4's crc32part and of component metadata's fileCrc, bit by bit
+    (reflected polynomial 0xEDB88320, from 0, no final inversion): an oracle beside the
+    code's zlib-based one."""
+    crc = 0
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
+    return crc

@@ -38,6 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from quadcosim.cosim.params import INT32
 from quadcosim.mavlink_bridge import links
 
+from helpers import mavlink_crc32
 from vehicle import SteppedVehicle
 
 C = mavlink
@@ -56,15 +57,6 @@ assert ERR == {"Fail": C.MAV_FTP_ERR_FAIL, "InvalidDataSize": C.MAV_FTP_ERR_INVA
                "NoSessionsAvailable": C.MAV_FTP_ERR_NOSESSIONSAVAILABLE,
                "EOF": C.MAV_FTP_ERR_EOF, "UnknownCommand": C.MAV_FTP_ERR_UNKNOWNCOMMAND,
                "FileNotFound": C.MAV_FTP_ERR_FILENOTFOUND}
-
-
-def mavlink_crc32(data: bytes) -> int:
-    crc = 0
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
-    return crc
 
 
 def request(seq, session, opcode, data=b"", size=None, offset=0) -> bytes:

@@ -453,7 +453,7 @@ def test_mavproxy_ftp_reads_the_component_metadata(session):
     MAVProxy's own FTP client (the ftp module) against the vehicle's server."""
     import json
 
-    from test_mavlink_ftp import mavlink_crc32
+    from helpers import mavlink_crc32
 
     s, tmp, out = session["steps"], session["tmp"], session["mavproxy_output"]
     assert s["ftp_general.json"] and s["ftp_parameters.json"], out
@@ -465,7 +465,7 @@ def test_mavproxy_ftp_reads_the_component_metadata(session):
     # the parameters MAVProxy listed over the parameter protocol, with their types
     values = {m.param_id: m.param_type for m in session["relay"].vehicle_sent("PARAM_VALUE")}
     meta = {p["name"]: p["type"] for p in json.loads(params)["parameters"]}
-    assert set(meta) == set(values)
+    assert values and set(meta) == set(values)
     assert all(meta[n] == ("Int32" if t == mavlink.MAV_PARAM_TYPE_INT32 else "Float")
                for n, t in values.items())
     assert s["ftp_list"], out

@@ -440,7 +440,7 @@ def _stopped(proc, group, code: int, says: str) -> None:
     assert not alive, f"left behind: {alive}"
 
 
-def test_an_interrupted_sweep_resumes_without_redoing_runs(small, tmp_path):
+def test_an_interrupted_sweep_resumes_without_redoing_runs(fmu_path, tmp_path):
     """SIGINT (Ctrl-C) to ``quadcosim sweep`` midway, then the same command again."""
     proc, out, group, total, spec = _sweep_midway(tmp_path, 5)
     os.killpg(proc.pid, signal.SIGINT)
@@ -469,7 +469,8 @@ def _pgid(pid: int) -> int | None:
         return None
 
 
-def test_sigterm_to_the_sweep_alone_stops_its_pool_and_keeps_what_is_done(small, tmp_path):
+def test_sigterm_to_the_sweep_alone_stops_its_pool_and_keeps_what_is_done(fmu_path,
+                                                                           tmp_path):
     """SIGTERM to the sweep's process only (as a process manager or a CI timeout sends
     it): its workers and fork server do not outlive it, the runs done and their table are
     kept, and it ends with 128 + SIGTERM and one line saying so."""
