@@ -79,6 +79,30 @@ def _slices(incoming: list[tuple[object, int, object, int]]) -> list[tuple]:
     return [tuple(c) for c in out]
 
 
+def _straight_line(ft_plan: list, stepped_copies: list, apply_commands: Callable[[], None],
+                   no_commands: Callable[[], bool]) -> Callable[[int, float], None]:
+    """``exchange(k, t)``: the queued commands (if any), then the plan's copies and
+    evaluations in its order, as one function written out line by line, each copy a
+    slice assignment between the lists themselves (``dst[d0:d1] = src[s0:s1]``, or
+    ``= src`` for a whole list), as namedtuple and dataclasses write their methods."""
+    env: dict[str, object] = {"apply_commands": apply_commands, "no_commands": no_commands}
+    lines = ["def exchange(k, t):", "    if not no_commands():", "        apply_commands()"]
+
+    def copies(items):
+        for src, s0, s1, dst, d0, d1, whole in items:
+            n = len(env)
+            env[f"src{n}"], env[f"dst{n}"] = src, dst
+            lines.append(f"    dst{n}[{d0}:{d1}] = src{n}" + ("" if whole else f"[{s0}:{s1}]"))
+
+    for i, (evaluate, items) in enumerate(ft_plan):
+        copies(items)
+        env[f"evaluate{i}"] = evaluate
+        lines.append(f"    evaluate{i}(k, t)")
+    copies(stepped_copies)
+    exec(compile("\n".join(lines), "<quadcosim.cosim.master exchange>", "exec"), env)  # noqa: S102
+    return env["exchange"]
+
+
 @dataclass
 class Master:
     """Fixed-step Jacobi master.
@@ -117,12 +141,12 @@ class Master:
             raise ValueError(f"the real-time factor must be positive, got {self.realtime}")
         self.connections = [Connection(*c) if not isinstance(c, Connection) else c
                             for c in self.connections]
+        self.commands: queue.SimpleQueue[Callable[[Master], None]] = queue.SimpleQueue()
         self._compile()
         self.k = 0
         #: paced runs: perf_counter() time at which the next communication point is due
         #: (threads beside the master, such as the MAVLink receiver, keep out of its way)
         self.next_due: float | None = None
-        self.commands: queue.SimpleQueue[Callable[[Master], None]] = queue.SimpleQueue()
         self._stop_requested: str | None = None
 
     # ---- wiring --------------------------------------------------------------------
@@ -174,11 +198,15 @@ class Master:
         self._plan()
 
     def _plan(self) -> None:
-        """What _exchange walks each point: each feedthrough unit's evaluate with its
+        """What ``_exchange`` does each point: each feedthrough unit's evaluate after its
         copies, in order; then the copies into every stepped unit, in the units' order.
         A copy is (source list, s0, s1, destination list, d0, d1), on the lists that the
         units hold now (``run`` makes the plan again after the set-up); a copy of a whole
-        source list takes the list itself (no slice of it is made)."""
+        source list takes the list itself (no slice of it is made).
+
+        The plan is written out as one function without loops (:func:`_straight_line`):
+        walking it as data cost some 0.4 us a point, a tenth of what the co-simulation
+        adds to the plant's step."""
 
         def lists(copies):
             return [(su.outputs, s0, s1, du.inputs, d0, d1, s0 == 0 and s1 == len(su.outputs))
@@ -187,6 +215,8 @@ class Master:
         self._ft_plan = [(u.evaluate, lists(self._copies[u.name]))
                          for u in self.feedthrough_order]
         self._stepped_copies = lists([c for u in self.stepped for c in self._copies[u.name]])
+        self._exchange = _straight_line(self._ft_plan, self._stepped_copies,
+                                        self._apply_commands, self.commands.empty)
 
     def _transfer(self, unit) -> None:
         for su, s0, s1, du, d0, d1 in self._copies[unit.name]:
@@ -214,7 +244,8 @@ class Master:
         """Ask the run to stop at the next communication point (thread-safe)."""
         self._stop_requested = reason
 
-    def _exchange(self, k: int, t: float) -> None:
+    def _apply_commands(self) -> None:
+        """Run the queued commands, in order."""
         commands = self.commands
         while not commands.empty():
             try:
@@ -222,13 +253,6 @@ class Master:
             except queue.Empty:  # pragma: no cover - a single consumer
                 break
             cmd(self)
-        # _transfer(u) written out: the feedthrough units in order, then the stepped ones
-        for evaluate, copies in self._ft_plan:
-            for src, s0, s1, dst, d0, d1, whole in copies:
-                dst[d0:d1] = src if whole else src[s0:s1]
-            evaluate(k, t)
-        for src, s0, s1, dst, d0, d1, whole in self._stepped_copies:
-            dst[d0:d1] = src if whole else src[s0:s1]
 
     def run(self, n_steps: int | None = None, *,
             script: Callable[[Master, int], None] | None = None) -> RunResult:
@@ -245,7 +269,7 @@ class Master:
         started = []
         k = 0
         T, t0, num, den = self.T, self.t0, self._num, self._den
-        stepped, exchange, isfinite = self.stepped, self._exchange, math.isfinite
+        stepped, isfinite = self.stepped, math.isfinite
         try:
             for u in self.units:
                 u.setup(self.t0)
