@@ -271,7 +271,6 @@ def breakdown(scenario: Scenario, n: int,
     if master.stepped != [plant, controller] or scenario.script_runner(T) is not None:
         raise RuntimeError("the breakdown's copy of the loop no longer matches the system")
     recorder = _recorder(out_dir, n) if out_dir else None
-    observe = recorder.on_step if recorder else _no_observer
     info = {"n_ft": len(master.feedthrough_order), "n_c": len(master.connections),
             "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS)}
     n_warm = int(round(HOVER_AFTER / master.T))
@@ -285,6 +284,7 @@ def breakdown(scenario: Scenario, n: int,
     master._plan()
     if recorder:
         recorder.on_start(master)
+    observe = recorder.on_step if recorder else _no_observer  # the run's, after its start
     gc.disable()
     try:
         for k in range(n_warm + n):

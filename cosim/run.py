@@ -69,11 +69,11 @@ def _large_pipe(f, size: int = 1 << 20) -> None:
 class Recorder(Observer):
     """Writes results.csv as the run goes and keeps the columns for the summary.
 
-    Each communication point appends the time and the output (or input) lists of the
-    recorded units to one flat list of floats; every ``flush_every`` rows the rows
-    gathered are turned into one float64 block (packed with ``struct``, then the columns
-    picked with one numpy index), written to the file as CSV text in one piece and flushed (and
-    at the end, whatever the end). ``keep=False`` keeps nothing once written (a long live
+    Each communication point packs the time and the output (or input) lists of the
+    recorded units into the next row of a float64 block (one ``struct`` call); every
+    ``flush_every`` rows the columns are picked from the block with one numpy index and
+    written to the file as CSV text in one piece, and flushed (and at the end, whatever
+    the end). ``keep=False`` keeps nothing once written (a long live
     session's memory stays flat). The values are the units' floats: a row of results.csv
     reads back to exactly what the units output at that point.
 
@@ -104,9 +104,11 @@ class Recorder(Observer):
         self._writer: subprocess.Popen | None = None
         self._whole: list[list[float]] = []  # the lists gathered whole at each point
         self._parts: list[tuple] = []  # (list, lo, hi): the spans gathered of the others
-        self._flat: list[float] = []  # rows gathered: t, unit 0's list, unit 1's list, ...
-        self._width = 1  # floats per gathered row
+        self._width = 1  # floats per gathered row: t, the whole lists, the spans
+        self._buf = bytearray()  # rows gathered, packed: self._at bytes of them so far
+        self._at = 0
         self._perm = np.zeros(1, dtype=np.intp)  # column j of a block: a gathered row's item
+        self._packer = _not_started
         self._blocks: list[np.ndarray] = []  # kept blocks, n x (1 + len(columns))
         self._lists: dict[str, list[float]] | None = None
 
@@ -143,9 +145,11 @@ class Recorder(Observer):
         self._width = at
         self._perm = np.array([0] + [offset[u] + i - spans[u][0] for u, i in picks],
                               dtype=np.intp)
-        self._flat, self._blocks, self._lists = [], [], None
-        self._every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
-        self._limit = self._every * self._width
+        self._blocks, self._lists = [], None
+        every = min(self.flush_every, self.BLOCK) if self.path else self.BLOCK
+        row = struct.Struct(f"{self._width}d")
+        self._buf, self._at = bytearray(every * row.size), 0
+        self.on_step = self._packer = _row_packer(self, row, every)
         self.helper_started = False
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -171,29 +175,25 @@ class Recorder(Observer):
         self.helper_started = True
 
     def on_step(self, master: Master, k: int, t: float) -> None:
-        flat = self._flat
-        flat.append(t)
-        for values in self._whole:  # the units' lists, copied
-            flat += values
-        for values, lo, hi in self._parts:
-            flat += values[lo:hi]
-        if len(flat) >= self._limit:
-            self._flush()
+        """Pack point k's row into the block, and flush a full block: the run's packer,
+        written out for its lists by ``on_start`` (:func:`_row_packer`), which also puts
+        it in this method's place on the instance, so that the master calls it directly."""
+        self._packer(master, k, t)
 
     def _flush(self) -> None:
         """The gathered rows as one block: to the file (flushed), and kept if asked."""
-        flat = self._flat
-        if not flat:
+        at = self._at
+        if not at:
             return
-        self._flat = []
-        # struct packs the floats into doubles about five times faster than np.fromiter
-        rows = np.frombuffer(struct.pack(f"{len(flat)}d", *flat),
-                             dtype=np.float64).reshape(-1, self._width)
-        block = rows[:, self._perm]
+        self._at = 0
+        rows = np.frombuffer(self._buf, dtype=np.float64, count=at // 8)
+        # a copy in C order (the buffer is reused; the helper reads rows)
+        block = rows.reshape(-1, self._width).take(self._perm, axis=1)
+        del rows
         if self._writer is not None:
-            data = block.tobytes()
             try:
-                self._writer.stdin.write(len(data).to_bytes(8, "little") + data)
+                self._writer.stdin.write(block.nbytes.to_bytes(8, "little"))
+                self._writer.stdin.write(block)
                 self._writer.stdin.flush()
             except OSError:
                 self._end_writer()  # raises with the helper's message
@@ -227,11 +227,14 @@ class Recorder(Observer):
     @property
     def data(self) -> dict[str, list[float]]:
         """The recorded columns as lists of floats."""
-        if self._lists is None or self._flat:
+        if self._lists is None or self._at:
             self._lists = {k: v.tolist() for k, v in self.arrays.items()}
         return self._lists
 
     def on_stop(self, master: Master, result: RunResult) -> None:
+        # the run's packer refers to this recorder: no cycle is left for the collector
+        self.__dict__.pop("on_step", None)
+        self._packer = _not_started
         try:
             self._flush()
         finally:
@@ -242,6 +245,35 @@ class Recorder(Observer):
                 os.fsync(self._file.fileno())
                 self._file.close()
                 self._file = None
+
+
+def _not_started(master: Master, k: int, t: float) -> None:
+    raise RuntimeError("Recorder.on_step outside a run (before on_start or after on_stop)")
+
+
+def _row_packer(rec: Recorder, row: struct.Struct, rows: int):
+    """``on_step(master, k, t)`` of a recorder's run: ``row.pack_into`` of the time, each
+    whole list (``*values``) and each span (``*values[lo:hi]``) into the next row of
+    ``rec._buf``, which holds ``rows`` rows; a full buffer is flushed. It is written out
+    for the run's lists, as namedtuple and dataclasses write their methods: one call
+    with the lists unpacked into it, where a loop over the lists and a list of the row's
+    floats cost some 0.5 us a point more (measured in the closed loop)."""
+    env: dict[str, object] = {"pack_into": row.pack_into, "buf": rec._buf, "rec": rec}
+    args = ["t"]
+    for i, values in enumerate(rec._whole):
+        env[f"whole{i}"] = values
+        args.append(f"*whole{i}")
+    for i, (values, lo, hi) in enumerate(rec._parts):
+        env[f"part{i}"] = values
+        args.append(f"*part{i}[{lo}:{hi}]")
+    code = (f"def on_step(master, k, t):\n"
+            f"    at = rec._at\n"
+            f"    pack_into(buf, at, {', '.join(args)})\n"
+            f"    rec._at = at = at + {row.size}\n"
+            f"    if at == {row.size * rows}:\n"
+            f"        rec._flush()\n")
+    exec(compile(code, "<quadcosim.cosim.run recorder row>", "exec"), env)  # noqa: S102
+    return env["on_step"]
 
 
 #: a run as fast as possible of at least this many steps (or of no set length) has its
