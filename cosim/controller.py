@@ -114,13 +114,16 @@ def nested_saturation(angle: float, rate: float, pos: float, vel: float, g: floa
     nu1 = angle + rate  # (39)
     nu2 = nu1 + angle + v  # (49)
     nu3 = nu2 + 2.0 * v + angle + p  # (56)
+    # each sigma_i(s) = sat(s, M_i), written out as sat's comparisons (a call costs more
+    # than the level: 0.3 us of a law's 5 us)
+    M1, M2, M3, M4 = M
     s4 = nu3  # (59)
-    s3 = nu2 + sat(s4, M[3])  # (52)
-    s2 = nu1 + sat(s3, M[2])  # (45)
-    s1 = rate + sat(s2, M[1])  # (35)
+    s3 = nu2 + (M4 if s4 > M4 else (-M4 if s4 < -M4 else s4))  # (52)
+    s2 = nu1 + (M3 if s3 > M3 else (-M3 if s3 < -M3 else s3))  # (45)
+    s1 = rate + (M2 if s2 > M2 else (-M2 if s2 < -M2 else s2))  # (35)
     if out is not None:
         out[:] = (nu1, nu2, nu3, s1, s2, s3, s4)
-    return -sat(s1, M[0])
+    return -(M1 if s1 > M1 else (-M1 if s1 < -M1 else s1))
 
 
 def trig(theta: float, phi: float) -> tuple[float, float, float, float]:

@@ -171,8 +171,12 @@ def _no_guard(post_init):
     return patched
 
 
-def _sigma3_removed(sat):
-    return lambda s, M: s if M == 0.2 else sat(s, M)
+def _sigma3_removed(nested_saturation):
+    """The law of (61) and (66) with sigma3 the identity: M3 = inf (sat(s, inf) is s)."""
+    def without_sigma3(angle, rate, pos, vel, g, M, sign, out=None):
+        return nested_saturation(angle, rate, pos, vel, g, (M[0], M[1], math.inf, M[3]),
+                                 sign, out)
+    return without_sigma3
 
 
 #: What each break-it test removes from the flown law, and how (the controller module's
@@ -181,7 +185,8 @@ BREAKS = {
     "C of (15)": ("_coriolis", lambda ctl: _zero_coriolis),
     "J of (15)": ("_J", lambda ctl: _identity_J),
     "guard of (24)": ("guard", None),
-    "sigma3 of (61) and (66)": ("sat", lambda ctl: _sigma3_removed(ctl.sat)),
+    "sigma3 of (61) and (66)": ("nested_saturation",
+                                lambda ctl: _sigma3_removed(ctl.nested_saturation)),
 }
 
 
