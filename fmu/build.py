@@ -327,3 +327,37 @@ def build_fmu(out: str | os.PathLike | None = None, *, binary: bool = True,
     out.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(cached, out)
     return out
+
+
+#: The master's one-call exchange (fmu/c/exchange.c): not part of the FMU.
+EXCHANGE_SOURCE = "exchange.c"
+EXCHANGE_CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
+                   "-Wextra")
+
+
+def build_exchange() -> Path:
+    """Return the path of the master's exchange library (fmu/c/exchange.c, see
+    :meth:`quadcosim.fmu.plant.Plant.exchanger`), building it on first use into
+    :func:`cache_dir`, named by a hash of its source, the FMI headers and the flags, as
+    :func:`build_fmu` keeps the FMU. Raises BuildError where it cannot be built."""
+    _, ext = _platform()
+    hdr = _fmi_header_dir()
+    h = hashlib.sha256((C_DIR / EXCHANGE_SOURCE).read_bytes())
+    for name in FMI_HEADERS:
+        h.update(b"\0" + (hdr / name).read_bytes())
+    h.update(" ".join(EXCHANGE_CFLAGS).encode())
+    cached = cache_dir() / f"exchange-{h.hexdigest()[:16]}{ext}"
+    if not cached.exists():
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        with _build_lock(cached.parent):
+            if not cached.exists():
+                with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
+                    part = Path(tmp) / f"exchange{ext}"
+                    cmd = [*_compiler(), *EXCHANGE_CFLAGS, f"-I{hdr}", "-o", str(part),
+                           str(C_DIR / EXCHANGE_SOURCE)]
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        raise BuildError("compiling the exchange failed:\n" + " ".join(cmd)
+                                         + "\n" + proc.stderr)
+                    os.replace(part, cached)
+    return cached

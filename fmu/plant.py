@@ -12,6 +12,7 @@ FMU's own explanation (which names the variable), instead of a bare status code.
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import tempfile
@@ -26,6 +27,43 @@ MOTOR_INPUTS = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd")
 _VRS = value_references()
 _REAL_NAMES = {v.name for v in REALS}
 _BOOL_NAMES = {v.name for v in BOOLEANS}
+
+
+_EXCHANGE_CALLS = ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")
+_native: tuple | None = None  # (qc_exchange or None, why not, the library), once loaded
+
+
+def native_exchange():
+    """(``qc_exchange`` of fmu/c/exchange.c loaded, None), or (None, why it cannot be had):
+    built on the first call in a process (:func:`quadcosim.fmu.build.build_exchange`,
+    cached like the FMU), then kept."""
+    global _native
+    if _native is None:
+        import ctypes
+
+        from .build import BuildError, build_exchange
+
+        try:
+            lib = ctypes.CDLL(str(build_exchange()))
+            _native = (lib._FuncPtr(("qc_exchange", lib)), None, lib)
+        except (BuildError, OSError, AttributeError) as e:
+            _native = (None, f"{type(e).__name__}: {e}", None)
+    return _native[:2]
+
+
+@functools.cache
+def _exchange_step_type():
+    """The ctypes Structure of fmu/c/exchange.c's qc_exchange_t (made on first use)."""
+    import ctypes
+
+    class ExchangeStep(ctypes.Structure):
+        _fields_ = [("set_real", ctypes.c_void_p), ("do_step", ctypes.c_void_p),
+                    ("get_real", ctypes.c_void_p), ("component", ctypes.c_void_p),
+                    ("set_vrs", ctypes.c_void_p), ("n_set", ctypes.c_size_t),
+                    ("set_values", ctypes.c_void_p), ("get_vrs", ctypes.c_void_p),
+                    ("n_get", ctypes.c_size_t), ("get_values", ctypes.c_void_p)]
+
+    return ExchangeStep
 
 
 class PlantError(RuntimeError):
@@ -206,17 +244,23 @@ class Plant:
 
         return setter, getter
 
-    def exchanger(self, set_vrs: Sequence[int], get_vrs: Sequence[int]):
+    def exchanger(self, set_vrs: Sequence[int], get_vrs: Sequence[int], *,
+                  native: bool | None = None):
         """``exchange(values, t_next) -> outputs``: one communication step for a hot loop,
         the same three FMI calls as ``io``'s setter, :meth:`step_to` and ``io``'s getter
         (fmi2SetReal, fmi2DoStep, fmi2GetReal), made straight on the FMU's loaded
         functions over prebuilt arrays: fmpy's wrappers cost a third of a step's time
-        around the FMU. The functions are fresh pointers to the same symbols without
-        ctypes argument types, called with arguments already of the C types (the
+        around the FMU. A status above fmi2Warning raises PlantError with the FMU's
+        messages, as every call of this class does, and the calls after it are not made.
+
+        ``native`` (None: where it can be built) makes the three calls in one call from
+        Python, by the master's exchange in C (fmu/c/exchange.c, :func:`native_exchange`),
+        through the FMU's own function pointers; each foreign call from Python costs about
+        0.3 us. ``native=False`` makes them from Python: fresh pointers to the same symbols
+        without ctypes argument types, called with arguments already of the C types (the
         component, the arrays, their lengths as size_t, the times as doubles), which
-        spares ctypes a conversion of every argument of every call. A status above
-        fmi2Warning raises PlantError with the FMU's messages, as every call of this class
-        does."""
+        spares ctypes a conversion of every argument of every call. Both give the same
+        values; ``native=True`` raises PlantError where the C exchange cannot be had."""
         import ctypes
 
         from fmpy.fmi2 import fmi2Real, fmi2ValueReference
@@ -231,9 +275,38 @@ class Plant:
 
         set_real, do_step, get_real = raw("fmi2SetReal"), raw("fmi2DoStep"), raw("fmi2GetReal")
         c = ctypes.c_void_p(self._slave.component)
-        c_ns, c_ng = ctypes.c_size_t(ns), ctypes.c_size_t(ng)
-        c_t, c_h, c_true = ctypes.c_double(), ctypes.c_double(), ctypes.c_int(1)
+        c_t, c_h = ctypes.c_double(), ctypes.c_double()
         messages = self.messages
+        one_call, why_not = native_exchange() if native is not False else (None, None)
+        if native and one_call is None:
+            raise PlantError("the C exchange", [why_not])
+
+        if one_call is not None:
+            address = ctypes.addressof
+            step = _exchange_step_type()(*(ctypes.cast(f, ctypes.c_void_p).value
+                                   for f in (set_real, do_step, get_real)),
+                                 c.value, address(s_vr), ns, address(s_val), address(g_vr),
+                                 ng, address(g_val))
+            step_ref = ctypes.byref(step)
+
+            def exchange(values, t_next):
+                n = len(messages)
+                s_val[:] = values
+                c_t.value, c_h.value = self.time, t_next - self.time
+                failed = one_call(step_ref, c_t, c_h)
+                if failed:
+                    call = failed >> 8  # 1 fmi2SetReal, 2 fmi2DoStep, 3 fmi2GetReal
+                    if call == 3:  # the step was made
+                        self.time = t_next
+                    raise PlantError(_EXCHANGE_CALLS[call - 1], messages[n:])
+                self.time = t_next
+                return g_val[:]
+
+            exchange.keep = (step, s_vr, g_vr)  # what the C side points to lives as long
+            return exchange
+
+        c_ns, c_ng = ctypes.c_size_t(ns), ctypes.c_size_t(ng)
+        c_true = ctypes.c_int(1)
 
         def exchange(values, t_next):
             n = len(messages)

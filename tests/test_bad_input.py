@@ -116,3 +116,76 @@ def test_error_state_then_reset_by_a_new_instance_is_clean(fmu_path):
                 bad.step(T)
         good.step(T)
         assert good.get(["z"]) == pytest.approx([1.0], abs=1e-12)
+
+
+#: the plant unit's ports, as the closed loop exchanges them
+_IN = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd", "F_ext_x", "F_ext_y", "F_ext_z")
+_OUT = ("x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi", "p", "q", "r", "w1", "u")
+
+
+def _exchange_run(fmu_path, native: bool, steps: int = 120) -> list[list[float]]:
+    """A flight from the ground (contact, lift-off, a gust) through Plant.exchanger."""
+    from quadcosim.fmu.plant import resolve
+
+    wh = hover_speed()
+    out = []
+    with Plant({"z0": 0.0}, fmu=fmu_path) as plant:
+        exchange = plant.exchanger(resolve(_IN), resolve(_OUT), native=native)
+        for k in range(steps):
+            w = wh * (1.05 + 0.1 * math.sin(0.3 * k))
+            gust = 0.4 if 40 <= k < 60 else 0.0
+            out.append(exchange([w, w * 0.999, w, w * 1.001, gust, 0.0, 0.0], (k + 1) * T))
+        out.append([plant.time])
+    return out
+
+
+def test_the_c_exchange_gives_the_python_calls_values_bit_for_bit(fmu_path):
+    """fmu/c/exchange.c makes fmi2SetReal, fmi2DoStep and fmi2GetReal in one call: the
+    same values as the three calls made from Python, on the ground, in lift-off and in a
+    gust, and the plant's time kept alike."""
+    from quadcosim.fmu.plant import native_exchange
+
+    assert native_exchange()[0] is not None, native_exchange()[1]  # a C compiler is here
+    native, python = _exchange_run(fmu_path, True), _exchange_run(fmu_path, False)
+    assert native == python
+    assert python[-1] == [120 * T] and max(row[2] for row in python[:-1]) > 0.05  # it flew
+
+
+@pytest.mark.parametrize("native", [True, False])
+@pytest.mark.parametrize("call", ["fmi2SetReal", "fmi2DoStep", "fmi2GetReal"])
+def test_a_failing_call_of_the_exchange_names_the_call_and_the_fmus_message(
+        fmu_path, native, call):
+    """Each of the three calls failing (a NaN input; a step past the longest one; an
+    unknown value reference) raises PlantError naming that call with the FMU's own
+    message, by either path; the plant's time moves only when its step was made."""
+    from quadcosim.fmu.plant import resolve
+
+    wh = hover_speed()
+    values = [wh] * 4 + [0.0] * 3
+    get = resolve(_OUT)
+    t_next, match = T, None
+    if call == "fmi2SetReal":
+        values[1], match = math.nan, "w2_cmd = nan"
+    elif call == "fmi2DoStep":
+        t_next, match = 1e6, "longer than the largest step"
+    else:
+        get, match = [*get[:3], 10**6], "unknown value reference 1000000"
+    with Plant({"z0": 1.0, "w_init": wh}, fmu=fmu_path) as plant:
+        exchange = plant.exchanger(resolve(_IN), get, native=native)
+        with pytest.raises(PlantError, match=match) as err:
+            exchange(values, t_next)
+        assert err.value.function == call
+        assert plant.time == (t_next if call == "fmi2GetReal" else 0.0)
+
+
+def test_without_the_c_exchange_the_plant_makes_the_calls_itself(fmu_path, monkeypatch):
+    """Where exchange.c cannot be built (no C compiler), a run still runs, by the three
+    calls from Python; asking for the C exchange then says why it cannot be had."""
+    import quadcosim.fmu.plant as plant_module
+    from quadcosim.fmu.plant import resolve
+
+    monkeypatch.setattr(plant_module, "_native", (None, "BuildError: no C compiler", None))
+    with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
+        with pytest.raises(PlantError, match="the C exchange failed: BuildError: no C"):
+            plant.exchanger(resolve(_IN), resolve(_OUT), native=True)
+    assert _exchange_run(fmu_path, None, steps=30) == _exchange_run(fmu_path, False, steps=30)
