@@ -19,9 +19,9 @@ Measured, each repeat interleaved with the others, best and median over the repe
    ``run_scenario`` sets it up, timed up to the file's last line. The closed loop is
    also timed in the loop, as the bare loop is: the 2N-step run's time from the
    observers' start (after the units' set-up) to their stop, over 2N (a difference of
-   two runs carries the noise of both). Target: a closed-loop step with the recorder at
-   most 1.3 x the bare loop's (verdict on the ratio of the medians, timed in the loop).
-2c. the same target on pairs: --pairs pairs of runs of --pair-steps steps, a bare loop
+   two runs carries the noise of both).
+2c. the target, a closed-loop step with the recorder at most 1.3 x the bare loop's, on
+   pairs: --pairs pairs of runs of --pair-steps steps, a bare loop
    and a closed loop with the recorder back to back (in alternating order), and the
    median of the pairs' ratios (with its quartiles). A shared machine's speed drifts by
    tens of percent from one second to the next; both runs of a pair see the same speed.
@@ -39,7 +39,7 @@ Measured, each repeat interleaved with the others, best and median over the repe
    lift-off.
 
     python bench/bench_closed_loop.py [--stop-time 60] [--repeat 5] [--steps N]
-                                      [--substeps S] [--pairs 21] [--pair-steps 20000]
+                                      [--substeps S] [--pairs 31] [--pair-steps 20000]
 """
 
 from __future__ import annotations
@@ -352,9 +352,9 @@ def main(argv: list[str] | None = None) -> int:
                          "the breakdown time N steps (default 10000)")
     ap.add_argument("--scenario", type=Path, default=SCENARIO,
                     help="scenario file (default scenarios/hover.toml)")
-    ap.add_argument("--pairs", type=int, default=21,
+    ap.add_argument("--pairs", type=int, default=31,
                     help="pairs of section 2c, each a bare loop and a closed loop with the "
-                         "recorder, back to back (default 21)")
+                         "recorder, back to back (default 31)")
     ap.add_argument("--pair-steps", type=int, default=20_000,
                     help="steps of each run of section 2c (default 20000: a long run, "
                          "whose recorder has the CSV helper)")
@@ -468,9 +468,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'ratio closed with the recorder / bare, in the loop: medians':<62} {qm / bm:>9.2f}")
     by_repeat = statistics.median(q / b for q, b in zip(r["loop_rec"], r["bare"], strict=True))
     print(f"{'  same, median of the ratios repeat by repeat':<62} {by_repeat:>9.2f}")
-    verdict = "PASS" if qm / bm <= 1.3 else "FAIL"
-    print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's "
-          f"(of the medians, timed in the loop as the bare loop is): {verdict}")
+    print("(the verdict is on the pairs of section 2c: the ratio of two medians taken a\n"
+          " minute apart carries the machine's drift between them)")
 
     # 2c: paired runs, which a machine whose speed drifts by the second disturbs least
     print()
@@ -486,7 +485,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{q1:>5.2f}-{q3:.2f}")
     print(rule)
     verdict = "PASS" if q2 <= 1.3 else "FAIL"
-    print(f"target, on the median of the pairs' ratios: at most 1.3: {verdict}")
+    print(f"target: a closed-loop step with the recorder at most 1.3 x the bare loop's, on "
+          f"the median of the pairs' ratios (timed in the loop, as the bare loop is): "
+          f"{verdict}")
 
     # 2b: CPU time, which other load on the machine disturbs far less than wall time
     print()
