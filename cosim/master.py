@@ -18,6 +18,7 @@ holds during [t_k, t_k+1) were computed from the pose sampled at t_k-1. The cont
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import time
@@ -79,12 +80,26 @@ def _slices(incoming: list[tuple[object, int, object, int]]) -> list[tuple]:
     return [tuple(c) for c in out]
 
 
+@functools.lru_cache(maxsize=256)
+def _compiled(source: str, filename: str):
+    return compile(source, filename, "exec")
+
+
+def written_out(source: str, name: str, env: dict, filename: str) -> Callable:
+    """The function ``name`` that ``source`` defines, with ``env`` as its globals: a
+    function written out for its objects (as namedtuple and dataclasses write their
+    methods), which refers to them by the names that ``env`` gives them. The code of a
+    source is compiled once per process (a sweep's runs share their wiring's)."""
+    exec(_compiled(source, filename), env)  # noqa: S102
+    return env[name]
+
+
 def _straight_line(ft_plan: list, stepped_copies: list, apply_commands: Callable[[], None],
                    no_commands: Callable[[], bool]) -> Callable[[int, float], None]:
     """``exchange(k, t)``: the queued commands (if any), then the plan's copies and
-    evaluations in its order, as one function written out line by line, each copy a
-    slice assignment between the lists themselves (``dst[d0:d1] = src[s0:s1]``, or
-    ``= src`` for a whole list), as namedtuple and dataclasses write their methods."""
+    evaluations in its order, as one function written out line by line
+    (:func:`written_out`), each copy a slice assignment between the lists themselves
+    (``dst[d0:d1] = src[s0:s1]``, or ``= src`` for a whole list)."""
     env: dict[str, object] = {"apply_commands": apply_commands, "no_commands": no_commands}
     lines = ["def exchange(k, t):", "    if not no_commands():", "        apply_commands()"]
 
@@ -99,8 +114,7 @@ def _straight_line(ft_plan: list, stepped_copies: list, apply_commands: Callable
         env[f"evaluate{i}"] = evaluate
         lines.append(f"    evaluate{i}(k, t)")
     copies(stepped_copies)
-    exec(compile("\n".join(lines), "<quadcosim.cosim.master exchange>", "exec"), env)  # noqa: S102
-    return env["exchange"]
+    return written_out("\n".join(lines), "exchange", env, "<quadcosim.cosim.master exchange>")
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 from . import csvblocks, proof
 from .csvblocks import rows_text
 from .figure_job import FigureJob
-from .master import Master, Observer, RunResult
+from .master import Master, Observer, RunResult, written_out
 from .scenario import Scenario
 from .system import record_columns
 
@@ -88,8 +88,11 @@ class Recorder(Observer):
     returns.
     """
 
-    #: rows gathered before a block is made when nothing asks for an earlier flush
-    BLOCK = 512
+    #: rows gathered before a block is made when nothing asks for an earlier flush: the
+    #: block's buffer (64 rows of some 60 doubles) stays below malloc's threshold for new
+    #: pages, which a run's first block would otherwise fault in (some 0.2 ms a run, as
+    #: much as 5 % of a short flight in a sweep), and a block costs 0.05 us a point
+    BLOCK = 64
 
     def __init__(self, path: Path | None, columns: dict[str, str] = COLUMNS,
                  flush_every: int = 1, keep: bool = True, background: bool = False):
@@ -114,6 +117,7 @@ class Recorder(Observer):
 
     def on_start(self, master: Master) -> None:
         units, picks = [], []  # the recorded lists; (list position, index) per column
+        position: dict[int, int] = {}  # id of a recorded list -> its place in units
         for ref in self.columns.values():
             unit_name, _, var = ref.partition(".")
             unit = master.by_name[unit_name]
@@ -121,25 +125,24 @@ class Recorder(Observer):
                 values, i = unit.outputs, unit.OUTPUTS.index(var)
             else:  # an input: what the unit was given at the point
                 values, i = unit.inputs, unit.INPUTS.index(var)
-            if not any(v is values for v in units):
+            n = position.setdefault(id(values), len(units))
+            if n == len(units):
                 units.append(values)
-            picks.append((next(n for n, v in enumerate(units) if v is values), i))
+            picks.append((n, i))
         # a list is gathered whole, or (where less than half of it is recorded, as the
         # reference among the controller's inputs) the span of its recorded items
-        spans = []
-        for n, values in enumerate(units):
-            used = [i for u, i in picks if u == n]
-            lo, hi = min(used), max(used) + 1
-            spans.append((0, len(values)) if 2 * (hi - lo) > len(values) else (lo, hi))
-        self._whole = [v for v, (lo, hi) in zip(units, spans, strict=True)
-                       if (lo, hi) == (0, len(v))]
-        self._parts = [(v, lo, hi) for v, (lo, hi) in zip(units, spans, strict=True)
-                       if (lo, hi) != (0, len(v))]
+        spans = [[len(v), 0] for v in units]
+        for n, i in picks:
+            spans[n] = [min(spans[n][0], i), max(spans[n][1], i + 1)]
+        spans = [(0, len(v)) if 2 * (hi - lo) > len(v) else (lo, hi)
+                 for v, (lo, hi) in zip(units, spans, strict=True)]
+        whole = [n for n, v in enumerate(units) if spans[n] == (0, len(v))]
+        parts = [n for n, v in enumerate(units) if spans[n] != (0, len(v))]
+        self._whole = [units[n] for n in whole]
+        self._parts = [(units[n], *spans[n]) for n in parts]
         # the gathered row: t, the whole lists in order, then the spans in order
-        order = [n for n, v in enumerate(units) if any(v is w for w in self._whole)] + \
-                [n for n, v in enumerate(units) if not any(v is w for w in self._whole)]
         offset, at = {}, 1
-        for n in order:
+        for n in whole + parts:
             offset[n] = at
             at += spans[n][1] - spans[n][0]
         self._width = at
@@ -255,9 +258,9 @@ def _row_packer(rec: Recorder, row: struct.Struct, rows: int):
     """``on_step(master, k, t)`` of a recorder's run: ``row.pack_into`` of the time, each
     whole list (``*values``) and each span (``*values[lo:hi]``) into the next row of
     ``rec._buf``, which holds ``rows`` rows; a full buffer is flushed. It is written out
-    for the run's lists, as namedtuple and dataclasses write their methods: one call
-    with the lists unpacked into it, where a loop over the lists and a list of the row's
-    floats cost some 0.5 us a point more (measured in the closed loop)."""
+    for the run's lists (:func:`~quadcosim.cosim.master.written_out`): one call with the
+    lists unpacked into it, where a loop over the lists and a list of the row's floats
+    cost some 0.5 us a point more (measured in the closed loop)."""
     env: dict[str, object] = {"pack_into": row.pack_into, "buf": rec._buf, "rec": rec}
     args = ["t"]
     for i, values in enumerate(rec._whole):
@@ -272,8 +275,7 @@ def _row_packer(rec: Recorder, row: struct.Struct, rows: int):
             f"    rec._at = at = at + {row.size}\n"
             f"    if at == {row.size * rows}:\n"
             f"        rec._flush()\n")
-    exec(compile(code, "<quadcosim.cosim.run recorder row>", "exec"), env)  # noqa: S102
-    return env["on_step"]
+    return written_out(code, "on_step", env, "<quadcosim.cosim.run recorder row>")
 
 
 #: a run as fast as possible of at least this many steps (or of no set length) has its
