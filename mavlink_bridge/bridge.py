@@ -108,6 +108,7 @@ class MavlinkBridge(Observer):
         self.after_ack: list = []
         self.mission_upload: dict | None = None
         self.mission_raw: dict | None = None  # mission type -> (the vehicle's, as uploaded)
+        self.mission_made: dict = {}  # mission type -> (plan, home, items): see stored()
         self.gcs_seen = False
 
     # ---- observer hooks ------------------------------------------------------------

@@ -30,7 +30,7 @@ from . import frames, wire
 
 C = mavlink
 RELATIVE = frozenset({C.MAV_FRAME_GLOBAL_RELATIVE_ALT, C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
-MAX_ITEMS = 500
+MAX_ITEMS = wire.MAX_ITEMS
 RAW = ("frame", "command", "current", "autocontinue", "param1", "param2", "param3",
        "param4", "x", "y", "z", "mission_type")
 MISSION, FENCE, RALLY = (C.MAV_MISSION_TYPE_MISSION, C.MAV_MISSION_TYPE_FENCE,
@@ -274,6 +274,19 @@ def stored(b, kind: int = MISSION) -> list[dict]:
     raw = (b.mission_raw or {}).get(kind)
     if raw is not None and raw[0] is current:
         return raw[1]
+    # a download asks for every item in turn (a fence of 500 vertices, 500 times): the
+    # items are made once per plan (a vehicle's plan is replaced, never changed, when it
+    # changes) and home; a race of two threads makes them twice, with the same result
+    made = b.mission_made.get(kind)
+    if made is not None and made[0] is current and made[1] == b.home:
+        return made[2]
+    items = _items(b, kind, current)
+    b.mission_made[kind] = (current, b.home, items)
+    return items
+
+
+def _items(b, kind: int, current) -> list[dict]:
+    """:func:`stored`'s items made from the vehicle's plan."""
     if kind == FENCE:
         return _fence_items(b, current) if current is not None else []
     if kind == RALLY:

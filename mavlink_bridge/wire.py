@@ -55,14 +55,27 @@ FTP_DATA_MAX, FTP_BURST_PACKETS = 239, 16
 FTP_ID, FTP_BURST = mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL, 15
 
 
+def payload_byte(frame, offset: int) -> int:
+    """Byte ``offset`` of a frame's payload (0 where MAVLink 2 truncated the payload's
+    trailing zeros)."""
+    start = 10 if frame[0] == V2 else 6
+    i = start + offset
+    return frame[i] if i < start + frame[1] else 0
+
+
+#: the FTP header's opcode in FILE_TRANSFER_PROTOCOL's payload: after the target
+#: network, system and component (1 byte each), the sequence (2) and the session (1)
+FTP_OPCODE_OFFSET = 6
+
+
 def read_cost(frame, msg_id: int) -> int:
     """The answers a read other than PARAM_REQUEST_LIST may take: an FTP burst's
-    FTP_BURST_PACKETS (its opcode read from the frame: the payload's 7th byte), else 1."""
-    if msg_id != FTP_ID:
-        return 1
-    start = 10 if frame[0] == V2 else 6
-    i = start + 6  # target network, system, component, then the FTP header's opcode
-    return FTP_BURST_PACKETS if i < start + frame[1] and frame[i] == FTP_BURST else 1
+    FTP_BURST_PACKETS (its opcode read from the frame's payload), else 1."""
+    if msg_id == FTP_ID and payload_byte(frame, FTP_OPCODE_OFFSET) == FTP_BURST:
+        return FTP_BURST_PACKETS
+    return 1
+
+
 #: Where the target system byte of a ``latest`` message is in its payload (MAVLink orders
 #: fields by size): a slot is kept per message and target, so that setpoints for another
 #: vehicle on the same link do not replace this vehicle's.
@@ -74,9 +87,7 @@ TARGET_OFFSET = {mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: 50,
 def target_byte(frame, msg_id: int) -> int:
     """The target system of a ``latest`` frame, read from its payload (0 where MAVLink 2
     truncated the payload's trailing zeros)."""
-    start = 10 if frame[0] == V2 else 6
-    i = start + TARGET_OFFSET[msg_id]
-    return frame[i] if i < start + frame[1] else 0
+    return payload_byte(frame, TARGET_OFFSET[msg_id])
 
 
 def frame_length(buf, i: int) -> int:
@@ -207,7 +218,8 @@ TYPE_COMMANDS = {
 }
 POSITIONAL = NAV_ITEMS | TYPE_COMMANDS[C.MAV_MISSION_TYPE_FENCE] | \
     TYPE_COMMANDS[C.MAV_MISSION_TYPE_RALLY]
-MAX_VERTICES = 500  # a polygon's (the items of an upload at most)
+MAX_ITEMS = 500  # the items of a mission, fence or rally upload at most
+MAX_VERTICES = MAX_ITEMS  # a polygon's (its vertices are items of one upload)
 _VERTICES = (Range(3, MAX_VERTICES, integer=True), C.MAV_MISSION_INVALID_PARAM1)
 _RADIUS = (Range(0.01, 2000.0), C.MAV_MISSION_INVALID_PARAM1)  # m
 ITEM_PARAMS = {  # command -> {field: (range, MAV_MISSION_RESULT if refused)}
@@ -231,7 +243,7 @@ FIELDS = {
         "lat_int": (LAT_E7, "position"), "lon_int": (LON_E7, "position"),
         "alt": (ALT, "position")},
     "MANUAL_CONTROL": {k: (Range(-1000, 1000), None) for k in ("x", "y", "z", "r")},
-    "MISSION_COUNT": {"count": (Range(0, 500), None)},
+    "MISSION_COUNT": {"count": (Range(0, MAX_ITEMS), None)},
     "SET_MODE": {}, "PARAM_SET": {}, "PARAM_REQUEST_READ": {}, "PARAM_REQUEST_LIST": {},
     "MISSION_REQUEST_LIST": {}, "MISSION_REQUEST": {}, "MISSION_REQUEST_INT": {},
     "MISSION_CLEAR_ALL": {}, "MISSION_SET_CURRENT": {}, "HEARTBEAT": {},

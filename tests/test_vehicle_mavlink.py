@@ -168,7 +168,7 @@ def test_a_scenarios_mission_downloads_as_waypoints():
     items = [MissionItem(0.6, 0.5, 0.8, loiter=2.0, acceptance_radius=0.15, yaw=0.5),
              MissionItem(kind=ItemKind.SPEED, speed=0.4), MissionItem(1.0, 0.0, 1.0)]
     b = SimpleNamespace(home=DEFAULT_HOME, vehicle=SimpleNamespace(mission=items),
-                        mission_raw=None)
+                        mission_raw=None, mission_made={})
     stored = mission_protocol.stored(b)
     assert [r["command"] for r in stored] == [C.MAV_CMD_NAV_WAYPOINT,
                                                C.MAV_CMD_DO_CHANGE_SPEED, C.MAV_CMD_NAV_WAYPOINT]
@@ -178,6 +178,49 @@ def test_a_scenarios_mission_downloads_as_waypoints():
         assert (got.x, got.y, got.z) == pytest.approx((sent.x, sent.y, sent.z), abs=0.02)
         assert (got.loiter, got.acceptance_radius) == (sent.loiter, sent.acceptance_radius)
     assert back[0].yaw == pytest.approx(0.5) and back[2].yaw is None
+
+
+def test_a_download_makes_a_scenarios_items_once_per_plan_and_home(monkeypatch):
+    """A ground station downloads a fence item by item: the 500 vertices of a scenario's
+    fence are made into items once, not once per item asked for; a new fence, or another
+    home, makes them again, and what is sent is what the plan gives."""
+    from quadcosim.cosim.vehicle import Fence, FenceZone
+
+    def polygon(n, r):
+        return Fence(zones=(FenceZone(True, tuple(
+            (r * math.cos(2 * math.pi * i / n), r * math.sin(2 * math.pi * i / n))
+            for i in range(n))),))
+
+    made = []
+    items = mission_protocol._items
+    monkeypatch.setattr(mission_protocol, "_items",
+                        lambda b, kind, current: made.append(kind) or items(b, kind, current))
+    vehicle = SimpleNamespace(mission=[], fence=polygon(500, 20.0), rally=[],
+                              mission_current=-1)
+    b = SimpleNamespace(home=DEFAULT_HOME, vehicle=vehicle, mission_raw=None,
+                        mission_made={})
+    FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+
+    def download():
+        sent = []
+        link = SimpleNamespace(send=sent.append)
+        msg = SimpleNamespace(mission_type=FENCE, get_srcSystem=lambda: 255,
+                              get_srcComponent=lambda: 190)
+        mission_protocol.on_request_list(b, link, msg)
+        for seq in range(sent[0].count):
+            mission_protocol.on_request_int(b, link, SimpleNamespace(**vars(msg), seq=seq))
+        return [(m.seq, m.command, m.x, m.y, m.param1) for m in sent[1:]]
+
+    def expected():
+        return [(i, r["command"], r["x"], r["y"], r["param1"])
+                for i, r in enumerate(items(b, FENCE, vehicle.fence))]
+
+    assert download() == expected() and len(expected()) == 500
+    assert made == [FENCE]  # once for the list and the 500 items
+    vehicle.fence = polygon(4, 5.0)  # a new plan
+    assert download() == expected() and len(made) == 2
+    b.home = (DEFAULT_HOME[0] + 0.01, *DEFAULT_HOME[1:])  # another home: other latitudes
+    assert download() == expected() and len(made) == 3
 
 
 # ---- a served mission ----------------------------------------------------------------------
