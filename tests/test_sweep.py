@@ -704,7 +704,7 @@ def test_the_run_key_hashes_the_code_that_computes_a_run_and_no_other():
     expected = {pkg / "fmu" / "plant.py", pkg / "cosim" / "run.py",
                 pkg / "cosim" / "controller.py", pkg / "cosim" / "units.py",
                 pkg / "cosim" / "master.py", pkg / "cosim" / "scenario.py",
-                pkg / "cosim" / "sweep" / "worker.py"}
+                pkg / "cosim" / "sweep" / "worker.py", pkg / "fmu" / "c" / "exchange.c"}
     files = {f.resolve() for f in sw.spec.run_files()}
     assert expected <= files
     for name in ("plots.py", "analysis.py", "sweep/report.py", "sweep/store.py",
@@ -714,6 +714,7 @@ def test_the_run_key_hashes_the_code_that_computes_a_run_and_no_other():
     for name in sw.RUN_MODULES:
         rel = name.removeprefix("quadcosim.").split(".")
         h.update(name.encode() + b"\0" + (pkg.joinpath(*rel[:-1]) / f"{rel[-1]}.py").read_bytes())
+    h.update(b"exchange.c\0" + (pkg / "fmu" / "c" / "exchange.c").read_bytes())
     assert sw.code_digest() == h.hexdigest()
 
 

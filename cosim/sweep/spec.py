@@ -254,13 +254,19 @@ RUN_MODULES = (
     "quadcosim.cosim.units", "quadcosim.cosim.verify", "quadcosim.cosim.sweep.worker",
     "quadcosim.cosim.proof", "quadcosim.cosim.system", "quadcosim.cosim.fmu_unit",
 )
+#: Files of the run's code besides the modules': the master's exchange in C (the FMU's
+#: own sources are in the FMU, which a run's key holds by its hash)
+RUN_C_FILES = ("exchange.c",)
 
 
 def run_files() -> list[Path]:
-    """The source files of :data:`RUN_MODULES` (found without importing them)."""
+    """The source files of :data:`RUN_MODULES`, then :data:`RUN_C_FILES` (found without
+    importing them)."""
     import importlib.util
 
-    return [Path(importlib.util.find_spec(m).origin) for m in RUN_MODULES]
+    c_dir = Path(importlib.util.find_spec("quadcosim.fmu").origin).parent / "c"
+    return [Path(importlib.util.find_spec(m).origin) for m in RUN_MODULES] + \
+        [c_dir / name for name in RUN_C_FILES]
 
 
 @functools.cache
@@ -271,7 +277,7 @@ def code_digest() -> str:
     from quadcosim import __version__
 
     h = hashlib.sha256(__version__.encode())
-    for name, f in zip(RUN_MODULES, run_files(), strict=True):
+    for name, f in zip(RUN_MODULES + RUN_C_FILES, run_files(), strict=True):
         h.update(name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
 
