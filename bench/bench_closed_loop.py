@@ -62,7 +62,7 @@ from quadcosim.cosim.run import COLUMNS, Recorder, run_recorder, run_scenario
 from quadcosim.cosim.scenario import Scenario, load
 from quadcosim.cosim.units import check_finite
 from quadcosim.fmu import build_fmu
-from quadcosim.fmu.plant import unpacked
+from quadcosim.fmu.plant import native_exchange, unpacked
 from quadcosim.fmu.variables import SUBSTEPS_PER_T, T_PAPER
 
 HERE = Path(__file__).resolve().parent
@@ -232,7 +232,7 @@ def setup_costs(scenario_path: Path, stop_time: float) -> dict[str, float]:
 PARTS = (
     ("time_of", "t_k = t0 + k num / den (Master.time_of written out)"),
     ("exchange", "Master._exchange ({n_ft} feedthrough units, {n_c} connections)"),
-    ("plant", "PlantUnit.do_step: set {n_in} inputs, fmi2DoStep, get {n_out} outputs"),
+    ("plant", "PlantUnit.do_step: set {n_in}, fmi2DoStep, get {n_out} ({calls})"),
     ("controller", "ControllerUnit.do_step"),
     ("check", "finite outputs (sum test), plant + controller"),
     ("recorder", "Recorder.on_step, writing results.csv"),
@@ -272,7 +272,8 @@ def breakdown(scenario: Scenario, n: int,
         raise RuntimeError("the breakdown's copy of the loop no longer matches the system")
     recorder = _recorder(out_dir, n) if out_dir else None
     info = {"n_ft": len(master.feedthrough_order), "n_c": len(master.connections),
-            "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS)}
+            "n_in": len(plant.INPUTS), "n_out": len(plant.OUTPUTS),
+            "calls": "one C call" if native_exchange()[0] else "3 calls from Python"}
     n_warm = int(round(HOVER_AFTER / master.T))
     acc = dict.fromkeys((key for key, _ in PARTS), 0)
     ns = time.perf_counter_ns
