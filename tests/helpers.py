@@ -1,7 +1,10 @@
 """Independent expectations for the tests: the rotation convention written from its
-definition, J(eta) of (14) from it, and a runner for the FMU."""
+definition, J(eta) of (14) from it, a runner for the FMU, and the ground stations'
+flat-earth conversions around home."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -135,3 +138,22 @@ def mavlink_crc32(data: bytes) -> int:
         for _ in range(8):
             crc = (crc >> 1) ^ (0xEDB88320 if crc & 1 else 0)
     return crc
+
+
+#: WGS 84's equatorial radius [m]: the ground stations' flat-earth conversions near home
+#: (1e-5 deg of latitude is about 1.11 m), written here from their definition, not from
+#: the bridge's frames module
+EARTH_RADIUS = 6378137.0
+
+
+def north_east(home, lat: float, lon: float) -> tuple[float, float]:
+    """(north, east) [m] of a latitude and longitude [deg] around home (lat, lon, ...)."""
+    return (math.radians(lat - home[0]) * EARTH_RADIUS,
+            math.radians(lon - home[1]) * EARTH_RADIUS * math.cos(math.radians(home[0])))
+
+
+def lat_lon(home, north: float, east: float) -> tuple[float, float]:
+    """The latitude and longitude [deg] of (north, east) [m] from home: north_east's
+    inverse."""
+    return (home[0] + math.degrees(north / EARTH_RADIUS),
+            home[1] + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(home[0])))))

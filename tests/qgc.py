@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import development as mavlink
 
+from helpers import lat_lon, north_east
+
 C = mavlink
 
 # ---- constants, each from the QGroundControl file named ---------------------------------
@@ -107,7 +109,6 @@ FTP_ACK, FTP_NAK = 128, 129
 FTP_ERR_EOF = 6
 FTP_HEADER = struct.Struct("<HBBBBBxI")  # seq, session, opcode, size, req_opcode, burst, offset
 FTP_DATA = 239
-EARTH_R = 6378137.0
 #: A bound of each transfer as a whole (this station's, far past QGroundControl's own
 #: timeouts, which a vehicle answering wrongly for ever could otherwise keep renewing)
 OPERATION_BOUND_S = 60.0
@@ -272,14 +273,10 @@ class QGC:
 
     # ---- geometry (QGeoCoordinate's spherical earth) -----------------------------------
     def north_east(self, lat, lon) -> tuple[float, float]:
-        lat0, lon0, _ = self.tm.home
-        return (math.radians(lat - lat0) * EARTH_R,
-                math.radians(lon - lon0) * EARTH_R * math.cos(math.radians(lat0)))
+        return north_east(self.tm.home, lat, lon)
 
     def coordinate(self, north: float, east: float) -> tuple[float, float]:
-        lat0, lon0, _ = self.tm.home
-        return (lat0 + math.degrees(north / EARTH_R),
-                lon0 + math.degrees(east / (EARTH_R * math.cos(math.radians(lat0)))))
+        return lat_lon(self.tm.home, north, east)
 
     def position(self) -> tuple[float, float, float]:
         """North, east [m] from home and the altitude above home [m]."""

@@ -53,10 +53,10 @@ from mavsdk.asyncio.plugins.telemetry import (  # noqa: E402
 
 from quadcosim.cosim.vehicle import ItemKind  # noqa: E402
 
+from helpers import lat_lon, north_east  # noqa: E402
 from vehicle import served  # noqa: E402
 
 REALTIME = 4.0  # the vehicle runs 4 times as fast as the wall clock; MAVSDK copes
-EARTH_RADIUS = 6378137.0  # m; 1e-5 deg of latitude is about 1.11 m
 TAKEOFF_ALT = 0.7  # m above home, set through MAVSDK (the default MIS_TAKEOFF_ALT is 0.5)
 SPEED = 0.3  # m/s, QC_MIS_SPEED's default
 #: the mission's waypoints: (north, east, up) from home [m]
@@ -64,18 +64,6 @@ LEGS = [(0.6, 0.0, 0.7), (0.6, 0.6, 0.9), (0.0, 0.6, 0.7)]
 
 
 # ---- helpers ---------------------------------------------------------------------------
-def local_from_global(home, lat, lon):
-    """(north, east) [m] of a latitude/longitude around home (flat earth)."""
-    north = math.radians(lat - home[0]) * EARTH_RADIUS
-    east = math.radians(lon - home[1]) * EARTH_RADIUS * math.cos(math.radians(home[0]))
-    return north, east
-
-
-def global_from_local(home, north, east):
-    lat = home[0] + math.degrees(north / EARTH_RADIUS)
-    lon = home[1] + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(home[0]))))
-    return lat, lon
-
 
 def paper_position(bridge):
     """The vehicle's (north, east, up) from the bridge's snapshot (x north, y west, z up)."""
@@ -224,19 +212,19 @@ def test_telemetry_on_the_ground(drone, vehicle):
     got = latest(d)
     home = got.home  # where the vehicle starts (and arms), as PX4 sets it
     hx, hy, _ = b.vehicle.home
-    hlat, hlon = global_from_local(b.home, hx, -hy)  # north = x, east = -y
+    hlat, hlon = lat_lon(b.home, hx, -hy)  # north = x, east = -y
     assert home.latitude_deg == pytest.approx(hlat, abs=1e-7)
     assert home.longitude_deg == pytest.approx(hlon, abs=1e-7)
     assert home.absolute_altitude_m == pytest.approx(b.home[2], abs=1e-3)
 
     pos = got.position
     n, e, up = paper_position(b)  # on the ground and still: the snapshot is the position
-    lat, lon = global_from_local(b.home, n, e)
+    lat, lon = lat_lon(b.home, n, e)
     assert pos.latitude_deg == pytest.approx(lat, abs=2e-7)
     assert pos.longitude_deg == pytest.approx(lon, abs=2e-7)
     assert pos.relative_altitude_m == pytest.approx(up, abs=0.01)
     assert pos.absolute_altitude_m == pytest.approx(b.home[2] + up, abs=0.01)
-    assert local_from_global(b.home, pos.latitude_deg, pos.longitude_deg) == \
+    assert north_east(b.home, pos.latitude_deg, pos.longitude_deg) == \
         pytest.approx((n, e), abs=0.02)
 
     att, s = got.attitude_euler, b.snapshot
@@ -369,8 +357,8 @@ def test_geofence_and_rally_points(drone, vehicle):
     east from home by the test's own flat-earth formula), downloaded as sent, cleared."""
     d, b = drone, vehicle.bridge
     square = [(-1.0, -1.0), (2.0, -1.0), (2.0, 1.0), (-1.0, 1.0)]  # (north, east) [m]
-    points = [Point(*global_from_local(b.home, n, e)) for n, e in square]
-    centre = Point(*global_from_local(b.home, 1.0, 0.5))
+    points = [Point(*lat_lon(b.home, n, e)) for n, e in square]
+    centre = Point(*lat_lon(b.home, 1.0, 0.5))
     d.run(d.geofence.upload_geofence(GeofenceData(
         [Polygon(points, FenceType.INCLUSION)], [Circle(centre, 0.3, FenceType.EXCLUSION)])))
     (poly, circle) = b.vehicle.fence.zones
@@ -385,7 +373,7 @@ def test_geofence_and_rally_points(drone, vehicle):
     assert got.circles[0].radius == pytest.approx(0.3, abs=1e-6)
     assert got.circles[0].fence_type == FenceType.EXCLUSION
 
-    lat, lon = global_from_local(b.home, 1.5, 0.5)
+    lat, lon = lat_lon(b.home, 1.5, 0.5)
     rally = [RawItem(0, 6, 5100, 0, 1, 0, 0, 0, 0, round(lat * 1e7), round(lon * 1e7), 1.0,
                      2)]  # NAV_RALLY_POINT in GLOBAL_RELATIVE_ALT_INT
     d.run(d.raw.upload_rally_points(rally))
@@ -408,7 +396,7 @@ def _arm(d, b):
 def _mission_items(home):
     items = []
     for n, e, up in LEGS:
-        lat, lon = global_from_local(home, n, e)
+        lat, lon = lat_lon(home, n, e)
         items.append(MissionItem(latitude_deg=lat, longitude_deg=lon, relative_altitude_m=up,
                                  speed_m_s=SPEED, is_fly_through=False,
                                  acceptance_radius_m=0.1))
@@ -492,7 +480,7 @@ def test_flight(drone, vehicle, loop):
     progress = d.run(d.mission.mission_progress())
     d.run(settled(b), timeout=15)
     got = latest(d, ("position", "flight_mode"))
-    n, e = local_from_global(b.home, got.position.latitude_deg, got.position.longitude_deg)
+    n, e = north_east(b.home, got.position.latitude_deg, got.position.longitude_deg)
     off = math.dist((n, e, got.position.relative_altitude_m), last)
     assert off < 0.2, (n, e, got.position)
     assert math.dist(paper_position(b), last) < 0.2
