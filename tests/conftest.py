@@ -54,6 +54,11 @@ def pytest_collection_modifyitems(config, items):
 ALONE_WHOLE = ("test_mavproxy",)
 
 
+#: Whether this process holds the run lock now (a fixture set up inside a span that holds
+#: it does not take it again: flock would make it wait for its own process)
+_held: list[bool] = []
+
+
 @contextmanager
 def _run_lock(folder, exclusive: bool):
     """The workers' run lock: exclusive for an ``alone`` test, shared for any other. A
@@ -61,14 +66,35 @@ def _run_lock(folder, exclusive: bool):
     favours neither)."""
     import fcntl
 
+    if _held:
+        yield
+        return
     with open(folder / "turnstile.lock", "a") as gate, open(folder / "run.lock", "a") as run:
         fcntl.flock(gate, fcntl.LOCK_EX)
         fcntl.flock(run, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
         fcntl.flock(gate, fcntl.LOCK_UN)
+        _held.append(exclusive)
         try:
             yield
         finally:
+            _held.pop()
             fcntl.flock(run, fcntl.LOCK_UN)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+    """A module's or the session's fixture is set up under the shared run lock, as a test
+    runs: setting up a flight, a sweep or a served vehicle loads the cores as a test does,
+    and an ``alone`` test of the other worker must not run meanwhile. (The lock of a
+    module that runs alone as a whole takes its own.)"""
+    factory = getattr(request.config, "_tmp_path_factory", None)  # what tmp_path_factory is
+    folder = _workers_folder(factory) if factory is not None else None
+    if folder is None or fixturedef.scope == "function" or \
+            fixturedef.argname == "_alone_whole_module":
+        yield
+        return
+    with _run_lock(folder, exclusive=False):
+        yield
 
 
 def _workers_folder(tmp_path_factory):
