@@ -40,15 +40,13 @@ class ParamSpec:
     max: float
     description: str
     choices: tuple[int, ...] | None = None  # the values an enumerated INT32 may take
-    #: SI, as ground stations spell them ("m", "m/s", "s"); unless given: UNITS, else
-    #: what the description states in brackets ("Takeoff altitude [m]"), else none
-    units: str = ""
 
-    def __post_init__(self):
-        if not self.units:
-            stated = re.search(r"\[([^\]]+)\]", self.description)
-            units = UNITS.get(self.name) or (stated[1] if stated else "")
-            object.__setattr__(self, "units", units)
+    @property
+    def units(self) -> str:
+        """SI, as ground stations spell them ("m", "m/s", "s"): :data:`UNITS`, else what
+        the description states in brackets ("Takeoff altitude [m]"), else none."""
+        stated = re.search(r"\[([^\]]+)\]", self.description)
+        return UNITS.get(self.name) or (stated[1] if stated else "")
 
 
 #: The units of parameters whose description states none: a gain of (25) or (26) in 1/s
