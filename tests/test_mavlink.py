@@ -4,6 +4,7 @@ rates, parameters, commands, setpoints, missions, the joystick, signing, the tlo
 from __future__ import annotations
 
 import math
+import statistics
 import time
 
 import pytest
@@ -30,8 +31,12 @@ def vehicle(tmp_path_factory):
 
 
 def test_heartbeat_identity_and_wall_clock_rate(vehicle):
-    hbs = vehicle.gcs.collect("HEARTBEAT", 3.2)
-    assert 3 <= len(hbs) <= 4  # 1 Hz of wall-clock time
+    hbs = vehicle.gcs.collect("HEARTBEAT", 4.5)
+    # 1 Hz of wall-clock time, not of the simulation's (6 times as fast): the median gap
+    # between arrivals, which one heartbeat made late by the machine's load (a long gap,
+    # then a short one) does not move
+    gaps = [b._timestamp - a._timestamp for a, b in zip(hbs, hbs[1:], strict=False)]
+    assert len(hbs) >= 4 and 0.8 <= statistics.median(gaps) <= 1.2, gaps
     hb = hbs[-1]
     assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert hb.type == mavlink.MAV_TYPE_QUADROTOR and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
