@@ -68,9 +68,7 @@ def item(b, msg) -> MissionItem | wire.Refusal | str:
     cmd = msg.command
     if cmd == C.MAV_CMD_DO_CHANGE_SPEED:
         return MissionItem(kind=ItemKind.SPEED, speed=msg.param2 if msg.param2 > 0 else None)
-    alt = msg.z + (b.home[2] if msg.frame in RELATIVE else 0.0)
-    x, y, z = frames.paper_from_ned(*frames.ned_from_global(b.home, msg.x / 1e7,
-                                                            msg.y / 1e7, alt))
+    x, y, z = _paper(b, msg.frame, msg.x, msg.y, msg.z)
     yaw = _finite(msg.param4)
     yaw = None if yaw is None else frames.yaw_to_psi(math.radians(math.remainder(yaw, 360.0)))
     kind, loiter, radius = ItemKind.WAYPOINT, 0.0, None
@@ -91,11 +89,15 @@ def item(b, msg) -> MissionItem | wire.Refusal | str:
     return it if why is None else why
 
 
+def _paper(b, frame: int, x: int, y: int, z: float) -> tuple[float, float, float]:
+    """(x, y, z) in the paper's frame of an item's x, y (degE7) and z (in its frame)."""
+    alt = z + (b.home[2] if frame in RELATIVE else 0.0)
+    return frames.paper_from_ned(*frames.ned_from_global(b.home, x / 1e7, y / 1e7, alt))
+
+
 def _position(b, r) -> tuple[float, float, float]:
-    """An item's (x, y, z) in the paper's frame (its x, y in degE7, z in its frame)."""
-    alt = r["z"] + (b.home[2] if r["frame"] in RELATIVE else 0.0)
-    return frames.paper_from_ned(*frames.ned_from_global(b.home, r["x"] / 1e7, r["y"] / 1e7,
-                                                         alt))
+    """A stored item's (x, y, z) in the paper's frame (:func:`_paper` of its fields)."""
+    return _paper(b, r["frame"], r["x"], r["y"], r["z"])
 
 
 def on_count(b, link, msg) -> None:
