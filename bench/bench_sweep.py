@@ -39,12 +39,15 @@ repeats (best: the highest rate, the lowest time).
    write the FMU to their cache). Each timed Dask sweep still connects a client and
    broadcasts the FMU and the base scenario, as ``run_sweep`` does. The local-pool
    baseline is measured again here, interleaved with the Dask sweeps, so beside the idle
-   cluster. Overhead in milliseconds of wall time per run: (Dask wall - local wall) / N
-   with start-up (best: from the best of each, median: from the medians), and 1 / steady
-   Dask rate - 1 / steady local rate without; with 2 workers the cost per task in a
-   worker is about twice that. The same for --short-runs runs of a spec written to a
-   temporary folder (base scenarios/robust-hover.toml with ``simulation.stop_time =
-   1.0``: 14 steps, a few milliseconds a run), where the overhead shows most.
+   cluster, in pairs back to back (the local pool first in even repeats, Dask first in
+   odd ones). Overhead in milliseconds of wall time per run: (Dask wall - local wall) / N
+   with start-up (best: from the best of each; median: the median of the pairs'
+   differences, which the machine's drift from one minute to the next disturbs least:
+   the target's figure), and 1 / steady Dask rate - 1 / steady local rate without; with
+   2 workers the cost per task in a worker is about twice that. The same for
+   --short-runs runs of a spec written to a temporary folder (base
+   scenarios/robust-hover.toml with ``simulation.stop_time = 1.0``: 14 steps, a few
+   milliseconds a run), where the overhead shows most.
 
 3. scale, in a process of its own (its peak resident memory is the figure): planning
    --plan-samples samples (default 100,000) of robustness.toml's 11 sampled axes (target:
@@ -201,14 +204,25 @@ def _ratio(num: list[dict], den: list[dict], key: str) -> tuple[float, float]:
     return bn / bd, mn / md
 
 
+def _quartiles(xs: list[float]) -> tuple[float, float]:
+    """(first, third) quartile (the values themselves for fewer than two)."""
+    if len(xs) < 2:
+        return min(xs), max(xs)
+    q1, _, q3 = statistics.quantiles(xs, n=4)
+    return q1, q3
+
+
 def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> float:
-    """ms of wall time per run, Dask minus the local pool; returns the median overhead as
-    a share of the local pool's median wall time per run."""
+    """ms of wall time per run, Dask minus the local pool; returns the median of the
+    pairs' overheads as a share of the local pool's median wall time per run."""
     walls_d, walls_l = _col(dask, "wall"), _col(local, "wall")
     best = (min(walls_d) - min(walls_l)) / n
-    med = (statistics.median(walls_d) - statistics.median(walls_l)) / n
+    med = statistics.median(d - w for d, w in zip(walls_d, walls_l, strict=True)) / n
     _row("overhead, ms per run, start-up included: (Dask - local wall) / N",
          best * 1e3, med * 1e3, fmt=".2f")
+    q1, q3 = _quartiles([d - w for d, w in zip(walls_d, walls_l, strict=True)])
+    print(f"  (median: of the {len(walls_d)} pairs' differences; their quartiles "
+          f"{q1 / n * 1e3:.2f} .. {q3 / n * 1e3:.2f})")
     _row("local pool, ms of wall time per run", min(walls_l) / n * 1e3,
          statistics.median(walls_l) / n * 1e3, fmt=".2f")
     (bd, md), (bl, ml) = (_bm(_col(dask, "steady"), high=True),
@@ -284,8 +298,8 @@ def main(argv: list[str] | None = None) -> int:
                          "study's own)")
     ap.add_argument("--short-runs", type=int, default=400,
                     help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
-    ap.add_argument("--repeat", type=int, default=3,
-                    help="repeats of every sweep, interleaved (default 3)")
+    ap.add_argument("--repeat", type=int, default=5,
+                    help="repeats of every sweep, interleaved (default 5)")
     ap.add_argument("--plan-samples", type=int, default=100_000,
                     help="samples planned in section 3 (default 100000)")
     ap.add_argument("--scale-runs", type=int, default=2000,
@@ -326,15 +340,14 @@ def main(argv: list[str] | None = None) -> int:
             cluster_start = time.perf_counter() - t0
             address = cluster.scheduler_address
             warm = timed_sweep(warm_sweep, tmp / "dask-warmup", scheduler=address)
-            for i in range(args.repeat):
-                r["local2c"].append(timed_sweep(long_sweep, tmp / f"local2c-{i}",
-                                                workers=WORKERS))
-                r["dask"].append(timed_sweep(long_sweep, tmp / f"dask-{i}",
-                                             scheduler=address))
-                r["short_local"].append(timed_sweep(short_sweep, tmp / f"short-local-{i}",
-                                                    workers=WORKERS))
-                r["short_dask"].append(timed_sweep(short_sweep, tmp / f"short-dask-{i}",
-                                                   scheduler=address))
+            for i in range(args.repeat):  # pairs back to back, in alternating order
+                for key, spec, local in (("local2c", long_sweep, True),
+                                         ("dask", long_sweep, False),
+                                         ("short_local", short_sweep, True),
+                                         ("short_dask", short_sweep, False))[::1 - 2 * (i % 2)]:
+                    r[key].append(timed_sweep(spec, tmp / f"{key}-{i}",
+                                              **({"workers": WORKERS} if local else
+                                                 {"scheduler": address})))
     sc = scale(args.plan_samples, args.scale_runs)
     total = time.perf_counter() - t_start
 
@@ -396,7 +409,8 @@ def main(argv: list[str] | None = None) -> int:
         if n == args.runs:
             verdict = "PASS" if share <= 0.10 else "FAIL"
             print(f"target: Dask's overhead per run at most 10 % of the local pool's time "
-                  f"per run (medians, start-up included): {100 * share:.1f} %: {verdict}")
+                  f"per run (median of the pairs, start-up included): {100 * share:.1f} %: "
+                  f"{verdict}")
         ratio = _ratio(dask, local, "rate")
         _row("rate Dask / local pool, start-up included", *ratio, fmt=".2f")
         _pid_note("local pool", local, WORKERS)
