@@ -246,12 +246,15 @@ def write_sources(folder: Path, guid: str) -> None:
         shutil.copyfile(hdr / name, folder / name)
 
 
-def _compile(src: Path, out: Path) -> None:
-    cmd = [*_compiler(), *CFLAGS, f"-I{src}", "-o", str(out),
-           *(str(src / s) for s in SOURCES + ("variables.c",)), "-lm"]
+def _run_compiler(cmd: list[str], what: str) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise BuildError("compiling the FMU failed:\n" + " ".join(cmd) + "\n" + proc.stderr)
+        raise BuildError(f"compiling {what} failed:\n" + " ".join(cmd) + "\n" + proc.stderr)
+
+
+def _compile(src: Path, out: Path) -> None:
+    _run_compiler([*_compiler(), *CFLAGS, f"-I{src}", "-o", str(out),
+                   *(str(src / s) for s in SOURCES + ("variables.c",)), "-lm"], "the FMU")
 
 
 def _pack(stage: Path, fmu: Path) -> None:
@@ -261,20 +264,32 @@ def _pack(stage: Path, fmu: Path) -> None:
                 z.write(path, path.relative_to(stage).as_posix())
 
 
-def _build_into(cached: Path, guid: str, binary: bool) -> None:
-    """Build the FMU in a private folder beside ``cached``, then rename it into place."""
-    with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
-        stage = Path(tmp) / "fmu"
-        write_sources(stage / "sources", guid)
-        (stage / "modelDescription.xml").write_text(model_description(guid))
-        if binary:
-            plat, ext = _platform()
-            (stage / "binaries" / plat).mkdir(parents=True)
-            _compile(stage / "sources", stage / "binaries" / plat /
-                     f"{MODEL_IDENTIFIER}{ext}")
-        part = Path(tmp) / "out.fmu"
-        _pack(stage, part)
-        os.replace(part, cached)
+def _build_into(tmp: Path, part: Path, guid: str, binary: bool) -> None:
+    """Build the FMU into ``part``, staging its files in the private folder ``tmp``."""
+    stage = tmp / "fmu"
+    write_sources(stage / "sources", guid)
+    (stage / "modelDescription.xml").write_text(model_description(guid))
+    if binary:
+        plat, ext = _platform()
+        (stage / "binaries" / plat).mkdir(parents=True)
+        _compile(stage / "sources", stage / "binaries" / plat / f"{MODEL_IDENTIFIER}{ext}")
+    _pack(stage, part)
+
+
+def _cached(cached: Path, make, force: bool = False) -> Path:
+    """``cached``, made unless it exists (or ``force``): ``make(tmp, part)`` writes it as
+    ``part`` in a private folder ``tmp`` beside it, which is then renamed into place,
+    under the cache's build lock and after a second look once the lock is held (another
+    process may have made it meanwhile)."""
+    if force or not cached.exists():
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        with _build_lock(cached.parent):
+            if force or not cached.exists():
+                with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
+                    part = Path(tmp) / f"part-{cached.name}"
+                    make(Path(tmp), part)
+                    os.replace(part, cached)
+    return cached
 
 
 @contextmanager
@@ -313,12 +328,8 @@ def build_fmu(out: str | os.PathLike | None = None, *, binary: bool = True,
     digest = source_hash()
     guid = guid_for(digest)
     suffix = "" if binary else "-sources"
-    cached = cache_dir() / f"{MODEL_IDENTIFIER}-{digest[:16]}{suffix}.fmu"
-    if force or not cached.exists():
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        with _build_lock(cached.parent):
-            if force or not cached.exists():  # not built meanwhile by another process
-                _build_into(cached, guid, binary)
+    cached = _cached(cache_dir() / f"{MODEL_IDENTIFIER}-{digest[:16]}{suffix}.fmu",
+                     lambda tmp, part: _build_into(tmp, part, guid, binary), force)
     if out is None:
         return cached
     out = Path(out)
@@ -346,18 +357,7 @@ def build_exchange() -> Path:
     for name in FMI_HEADERS:
         h.update(b"\0" + (hdr / name).read_bytes())
     h.update(" ".join(EXCHANGE_CFLAGS).encode())
-    cached = cache_dir() / f"exchange-{h.hexdigest()[:16]}{ext}"
-    if not cached.exists():
-        cached.parent.mkdir(parents=True, exist_ok=True)
-        with _build_lock(cached.parent):
-            if not cached.exists():
-                with tempfile.TemporaryDirectory(dir=cached.parent, prefix=".build-") as tmp:
-                    part = Path(tmp) / f"exchange{ext}"
-                    cmd = [*_compiler(), *EXCHANGE_CFLAGS, f"-I{hdr}", "-o", str(part),
-                           str(C_DIR / EXCHANGE_SOURCE)]
-                    proc = subprocess.run(cmd, capture_output=True, text=True)
-                    if proc.returncode != 0:
-                        raise BuildError("compiling the exchange failed:\n" + " ".join(cmd)
-                                         + "\n" + proc.stderr)
-                    os.replace(part, cached)
-    return cached
+    return _cached(cache_dir() / f"exchange-{h.hexdigest()[:16]}{ext}",
+                   lambda tmp, part: _run_compiler(
+                       [*_compiler(), *EXCHANGE_CFLAGS, f"-I{hdr}", "-o", str(part),
+                        str(C_DIR / EXCHANGE_SOURCE)], "the exchange"))
