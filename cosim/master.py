@@ -226,15 +226,10 @@ class Master:
             return [(su.outputs, s0, s1, du.inputs, d0, d1, s0 == 0 and s1 == len(su.outputs))
                     for su, s0, s1, du, d0, d1 in copies]
 
-        self._ft_plan = [(u.evaluate, lists(self._copies[u.name]))
-                         for u in self.feedthrough_order]
-        self._stepped_copies = lists([c for u in self.stepped for c in self._copies[u.name]])
-        self._exchange = _straight_line(self._ft_plan, self._stepped_copies,
-                                        self._apply_commands, self.commands.empty)
-
-    def _transfer(self, unit) -> None:
-        for su, s0, s1, du, d0, d1 in self._copies[unit.name]:
-            du.inputs[d0:d1] = su.outputs[s0:s1]
+        self._exchange = _straight_line(
+            [(u.evaluate, lists(self._copies[u.name])) for u in self.feedthrough_order],
+            lists([c for u in self.stepped for c in self._copies[u.name]]),
+            self._apply_commands, self.commands.empty)
 
     def time_of(self, k: int) -> float:
         """t_k = t0 + k T, from the integer k (no accumulated float step); for a Fraction

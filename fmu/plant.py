@@ -283,10 +283,10 @@ class Plant:
 
         if one_call is not None:
             address = ctypes.addressof
-            step = _exchange_step_type()(*(ctypes.cast(f, ctypes.c_void_p).value
-                                   for f in (set_real, do_step, get_real)),
-                                 c.value, address(s_vr), ns, address(s_val), address(g_vr),
-                                 ng, address(g_val))
+            pointers = (ctypes.cast(f, ctypes.c_void_p).value
+                        for f in (set_real, do_step, get_real))
+            step = _exchange_step_type()(*pointers, c.value, address(s_vr), ns,
+                                         address(s_val), address(g_vr), ng, address(g_val))
             step_ref = ctypes.byref(step)
 
             def exchange(values, t_next):
