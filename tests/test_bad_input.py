@@ -123,7 +123,7 @@ _IN = ("w1_cmd", "w2_cmd", "w3_cmd", "w4_cmd", "F_ext_x", "F_ext_y", "F_ext_z")
 _OUT = ("x", "y", "z", "vx", "vy", "vz", "psi", "theta", "phi", "p", "q", "r", "w1", "u")
 
 
-def _exchange_run(fmu_path, native: bool, steps: int = 120) -> list[list[float]]:
+def _exchange_run(fmu_path, native: bool | None, steps: int = 120) -> list[list[float]]:
     """A flight from the ground (contact, lift-off, a gust) through Plant.exchanger."""
     from quadcosim.fmu.plant import resolve
 
@@ -184,8 +184,9 @@ def test_without_the_c_exchange_the_plant_makes_the_calls_itself(fmu_path, monke
     import quadcosim.fmu.plant as plant_module
     from quadcosim.fmu.plant import resolve
 
+    by_c = _exchange_run(fmu_path, True, steps=30)
     monkeypatch.setattr(plant_module, "_native", (None, "BuildError: no C compiler", None))
     with Plant({"z0": 1.0}, fmu=fmu_path) as plant:
         with pytest.raises(PlantError, match="the C exchange failed: BuildError: no C"):
             plant.exchanger(resolve(_IN), resolve(_OUT), native=True)
-    assert _exchange_run(fmu_path, None, steps=30) == _exchange_run(fmu_path, False, steps=30)
+    assert _exchange_run(fmu_path, None, steps=30) == by_c  # the same values, from Python
