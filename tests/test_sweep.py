@@ -297,6 +297,11 @@ def test_a_row_equals_the_run_its_command_reproduces(small, tmp_path):
     assert summary["peak"]["theta"] == row["max_abs_theta"]
 
 
+def run_times(folder: Path) -> list[tuple[float, float]]:
+    return [(r["wall_time"], r["cpu_time"]) for r in map(
+        json.loads, (folder / "runs.jsonl").read_text().splitlines())]
+
+
 def test_a_dask_cluster_gives_the_same_table(small, tmp_path):
     sweep, folder, _ = small
     with _cluster() as cluster:
@@ -304,6 +309,35 @@ def test_a_dask_cluster_gives_the_same_table(small, tmp_path):
                         progress=False)
     assert out.executed == 12
     same_table(folder, tmp_path / "dask")
+    # each record's processor time is its own run's, in a pool process and in a Dask
+    # worker's task thread: more than none, never more than the run's elapsed time (a
+    # clock read once, or the process's time with the worker's other threads, exceeds it)
+    for where in (folder, tmp_path / "dask"):
+        for wall, cpu in run_times(where):
+            assert 0 < cpu <= wall + 1e-3, (where.name, wall, cpu)
+
+
+def test_fmu_bytes_are_written_once_and_not_hashed_again(tmp_path, monkeypatch, fmu_path):
+    import hashlib
+    from types import SimpleNamespace
+
+    from quadcosim.cosim.sweep import worker
+
+    monkeypatch.setenv("QUADCOSIM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(worker, "_FMU_FILES", {})
+    monkeypatch.setattr(worker, "_LAST_FMU", None)
+    hashed = []
+    monkeypatch.setattr(worker, "hashlib", SimpleNamespace(
+        sha256=lambda b: hashed.append(len(b)) or hashlib.sha256(b)))
+    data = Path(fmu_path).read_bytes()
+    first = worker._fmu_file(data)
+    assert Path(first).read_bytes() == data
+    assert worker._fmu_file(data) == first and len(hashed) == 1  # the same object
+    assert worker._fmu_file(bytes(bytearray(data))) == first and len(hashed) == 2
+    other = data + b"\0"
+    assert worker._fmu_file(other) != first and Path(worker._fmu_file(other)).read_bytes() \
+        == other
+    assert worker._fmu_file(data) == first  # not the last one's file
 
 
 def test_killing_a_dask_worker_mid_sweep(small, tmp_path):

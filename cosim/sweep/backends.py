@@ -76,8 +76,8 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                         if attempts[run.key] >= MAX_ATTEMPTS:
                             done(run, {"metrics": _error_metrics(
                                 f"its worker process died {MAX_ATTEMPTS} times while "
-                                "running it"), "wall_time": None, "pid": None,
-                                "retry": True})
+                                "running it"), "wall_time": None, "cpu_time": None,
+                                "pid": None, "retry": True})
                         else:
                             queue.insert(0, run)  # after the others
                         continue
@@ -186,7 +186,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                         continue
                     result = {"metrics": _error_metrics(f"its workers died while running it "
                                                         f"({e})"),
-                              "wall_time": None, "pid": None, "retry": True}
+                              "wall_time": None, "cpu_time": None, "pid": None, "retry": True}
                 except Exception as e:  # the cluster, not the run: stop, keep what is done
                     raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
                         from None

@@ -36,13 +36,19 @@ METRICS: dict[str, str] = {
 }
 
 _FMU_FILES: dict[str, str] = {}
+#: The last FMU given as bytes and its file: a Dask worker hands every task the one object
+#: it was sent, which is then not hashed again (held here, so its id is not reused).
+_LAST_FMU: tuple[bytes, str] | None = None
 _CONTEXT: dict[str, Any] = {}
 
 
 def _fmu_file(fmu: str | bytes) -> str:
     """A path to the FMU: as given, or the bytes written once into this machine's cache."""
+    global _LAST_FMU
     if isinstance(fmu, str | os.PathLike):
         return str(fmu)
+    if _LAST_FMU is not None and _LAST_FMU[0] is fmu:
+        return _LAST_FMU[1]
     sha = hashlib.sha256(fmu).hexdigest()
     if sha not in _FMU_FILES:
         from quadcosim.fmu.build import cache_dir
@@ -54,6 +60,7 @@ def _fmu_file(fmu: str | bytes) -> str:
             tmp.write_bytes(fmu)
             os.replace(tmp, target)
         _FMU_FILES[sha] = str(target)
+    _LAST_FMU = (fmu, _FMU_FILES[sha])
     return _FMU_FILES[sha]
 
 
@@ -94,7 +101,9 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
     ``context`` holds ``base_text``, ``base_source``, ``fmu`` (a path, or the FMU's bytes
     on a cluster whose workers may not share this machine's files) and ``code`` (the
     :func:`code_digest` the sweep was planned with). What goes wrong in the run is its
-    result (an error row); only a worker that runs other code raises.
+    result (an error row); only a worker that runs other code raises. ``wall_time`` and
+    ``cpu_time`` [s]: the run's elapsed time and its thread's processor time (less than the
+    elapsed time by what other threads and processes took of the core meanwhile).
     """
     from ..run import run_scenario
     from ..verify import evaluate
@@ -102,7 +111,7 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
     if context.get("code") not in (None, code_digest()):
         raise WorkerMismatch("this worker runs other quadcosim code than the machine that "
                              "planned the sweep: install the same version on every worker")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     try:
         scenario = loads(context["base_text"], context["base_source"], list(overrides),
                          name=Path(context["base_source"]).stem)
@@ -115,7 +124,8 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
             metrics = _metrics(out.summary, evaluate(scenario, out.summary))
         except Exception as e:  # an FMU that cannot load, a unit that raises
             metrics = _error_metrics(f"{type(e).__name__}: {e}")
-    return {"metrics": metrics, "wall_time": time.perf_counter() - t0, "pid": os.getpid()}
+    return {"metrics": metrics, "wall_time": time.perf_counter() - t0,
+            "cpu_time": time.thread_time() - c0, "pid": os.getpid()}
 
 
 def execute_chunk(chunk: list[tuple[str, ...]], context: dict) -> list[dict]:
