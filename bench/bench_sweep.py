@@ -34,35 +34,44 @@ repeats (best: the highest rate, the lowest time).
    process (no pool, no store; after one untimed run): what one core does.
 2. the per-run overhead of the Dask path against the local pool with 2 workers: a real
    ``distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True)`` on
-   127.0.0.1, started once after section 1 (its start is not counted) and warmed up by
-   a first small sweep (timed and shown on its own: its workers import quadcosim and
-   write the FMU to their cache). Each timed Dask sweep still connects a client and
-   broadcasts the FMU and the base scenario, as ``run_sweep`` does. The local-pool
-   baseline is measured again here, interleaved with the Dask sweeps, so beside the idle
-   cluster, in pairs back to back (the local pool first in even repeats, Dask first in
-   odd ones). Overhead in milliseconds of wall time per run: (Dask wall - local wall) / N
-   with start-up (best: from the best of each; median: the median of the pairs'
-   differences, which the machine's drift from one minute to the next disturbs least:
-   the target's figure), and 1 / steady Dask rate - 1 / steady local rate without; with
-   2 workers the cost per task in a worker is about twice that. The same for
-   --short-runs runs of a spec written to a temporary folder (base
-   scenarios/robust-hover.toml with ``simulation.stop_time = 1.0``: 14 steps, a few
-   milliseconds a run), where the overhead shows most.
+   127.0.0.1, configured as docs/sweeps.md advises for sweeps (``ADVISED``: the workers'
+   statistical profiler off, the event loops' health check once a second instead of
+   every 20 ms; --dask-defaults: Dask's defaults), started once after section 1 (its
+   start is not counted) and warmed up by a first small sweep (timed and shown on its own: its
+   workers import quadcosim and write the FMU to their cache). Each timed Dask sweep
+   still connects a client and broadcasts the FMU and the base scenario, as
+   ``run_sweep`` does. The local-pool baseline is measured again here, interleaved with
+   the Dask sweeps, so beside the idle cluster, in --pairs pairs back to back (the local
+   pool first in even pairs, Dask first in odd ones). Overhead in milliseconds of wall
+   time per run: (Dask wall - local wall) / N with start-up (best: from the best of each;
+   median: the median of the pairs' differences, which the machine's drift from one
+   minute to the next disturbs least: the target's figure), and 1 / steady Dask rate -
+   1 / steady local rate without; with 2 workers the cost per task in a worker is about
+   twice that. The overhead is then split: the time per run in which the workers' cores
+   ran no run's thread ((2 x wall - the runs' thread CPU time) / (2 N): start-up,
+   waiting, and the event loops, the scheduler and this process taking the cores), which
+   the machine's drift scales only by its own small size, and the ratio of a run's thread
+   CPU time on Dask to the pool's, which carries the drift in full (the speed of these
+   two shared cores moves by 10 % from one sweep to the next). The same for --short-runs
+   runs of a spec written to a temporary folder (base scenarios/robust-hover.toml with
+   ``simulation.stop_time = 1.0``: 14 steps, a few milliseconds a run), where the
+   overhead shows most.
 
 3. scale, in a process of its own (its peak resident memory is the figure): planning
    --plan-samples samples (default 100,000) of robustness.toml's 11 sampled axes (target:
    100,000 under 2 s), then a sweep of --scale-runs runs (default 2,000) of 2 s flights on
-   a LocalCluster of 2 workers: its time, rate and the process's peak RSS, and the time
-   100,000 runs would take at that rate.
+   a LocalCluster of 2 workers (as in section 2): its time, rate and the process's peak
+   RSS, and the time 100,000 runs would take at that rate.
 
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
-about 3 minutes on two cores (the default --runs is the study's own 500 runs: with
+about 6 minutes on two cores (the default --runs is the study's own 500 runs: with
 fewer, the fixed cost of a sweep and the machine's noise weigh more; 200 runs gave
 speed-ups from 1.76 to 2.01 over four runs of the benchmark).
 
-    python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 3]
-                                [--plan-samples 100000] [--scale-runs 2000]
+    python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 5] [--pairs 15]
+                                [--dask-defaults] [--plan-samples 100000]
+                                [--scale-runs 2000]
 """
 
 from __future__ import annotations
@@ -117,9 +126,11 @@ def timed_sweep(sweep: Sweep, out_dir: Path, *, workers: int | None = None,
                 scheduler: str | None = None) -> dict:
     """Run every planned run into out_dir (fresh) and time it; see the module docstring."""
     arrivals: list[tuple[float, int | None, float | None]] = []
+    cpu = []
 
     def on_result(rec: dict) -> None:
         arrivals.append((time.perf_counter(), rec.get("pid"), rec.get("wall_time")))
+        cpu.append(rec.get("cpu_time") or 0.0)
 
     t0 = time.perf_counter()
     out = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler, progress=False,
@@ -139,9 +150,14 @@ def timed_sweep(sweep: Sweep, out_dir: Path, *, workers: int | None = None,
     steady = sum((len(ts) - 1) / (ts[-1] - ts[0]) for ts in by_pid.values()
                  if len(ts) > 1 and ts[-1] > ts[0])
     run_times = [w for _, _, w in arrivals if w is not None]
+    slots = workers or WORKERS
     return {"wall": out.summary["wall_time"], "rate": out.summary["runs_per_second"],
             "steady": steady or None, "first": arrivals[0][0] - t0,
             "run": statistics.fmean(run_times) if run_times else None,
+            "run_cpu": sum(cpu) / n,
+            # wall time per run in which the workers' cores did not run a run's thread:
+            # start-up, waiting for work, and whatever else took the cores meanwhile
+            "lost": (slots * out.summary["wall_time"] - sum(cpu)) / (slots * n),
             "pids": len(by_pid)}
 
 
@@ -212,24 +228,43 @@ def _quartiles(xs: list[float]) -> tuple[float, float]:
     return q1, q3
 
 
-def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> float:
+def _paired(dask: list[dict], local: list[dict], key: str) -> list[float]:
+    return [d[key] - w[key] for d, w in zip(dask, local, strict=True)]
+
+
+def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> tuple[float, float]:
     """ms of wall time per run, Dask minus the local pool; returns the median of the
-    pairs' overheads as a share of the local pool's median wall time per run."""
+    pairs' overheads as a share of the local pool's median wall time per run, and the
+    same of the time per run in which the workers' cores ran no run."""
     walls_d, walls_l = _col(dask, "wall"), _col(local, "wall")
+    per_run = statistics.median(walls_l) / n
     best = (min(walls_d) - min(walls_l)) / n
-    med = statistics.median(d - w for d, w in zip(walls_d, walls_l, strict=True)) / n
+    diffs = _paired(dask, local, "wall")
+    med = statistics.median(diffs) / n
     _row("overhead, ms per run, start-up included: (Dask - local wall) / N",
          best * 1e3, med * 1e3, fmt=".2f")
-    q1, q3 = _quartiles([d - w for d, w in zip(walls_d, walls_l, strict=True)])
+    q1, q3 = _quartiles(diffs)
     print(f"  (median: of the {len(walls_d)} pairs' differences; their quartiles "
           f"{q1 / n * 1e3:.2f} .. {q3 / n * 1e3:.2f})")
-    _row("local pool, ms of wall time per run", min(walls_l) / n * 1e3,
-         statistics.median(walls_l) / n * 1e3, fmt=".2f")
+    _row("local pool, ms of wall time per run", min(walls_l) / n * 1e3, per_run * 1e3,
+         fmt=".2f")
     (bd, md), (bl, ml) = (_bm(_col(dask, "steady"), high=True),
                           _bm(_col(local, "steady"), high=True))
     _row("overhead, ms per run, steady: 1 / Dask rate - 1 / local rate",
          (1 / bd - 1 / bl) * 1e3, (1 / md - 1 / ml) * 1e3, fmt=".2f")
-    return med / (statistics.median(walls_l) / n)
+    for label, rows in (("local pool", local), ("Dask      ", dask)):
+        _row(f"{label}: ms per run of the cores' time not in a run",
+             *_bm([r["lost"] * 1e3 for r in rows], high=False), fmt=".2f")
+    lost = statistics.median(_paired(dask, local, "lost"))
+    q1, q3 = _quartiles(_paired(dask, local, "lost"))
+    print(f"{'  Dask - local pool (median of the pairs)':<64} {'':>9} {lost * 1e3:>9.2f}")
+    print(f"  (quartiles {q1 * 1e3:.2f} .. {q3 * 1e3:.2f}; the cores' time not in a run: "
+          f"{WORKERS} x wall - the runs' thread CPU time, per run and core)")
+    ratios = [d["run_cpu"] / w["run_cpu"] for d, w in zip(dask, local, strict=True)]
+    q1, q3 = _quartiles(ratios)
+    print(f"  a run's thread CPU time, Dask / local pool: median of the pairs "
+          f"{statistics.median(ratios):.3f} (quartiles {q1:.3f} .. {q3:.3f})")
+    return med / per_run, lost / per_run
 
 
 # ---- 3. scale ------------------------------------------------------------------------------
@@ -249,7 +284,25 @@ def write_scale_spec(folder: Path, samples: int) -> Path:
     return path
 
 
-def scale_child(samples: int, sweep_runs: int, out: Path) -> None:
+#: The Dask configuration docs/sweeps.md advises for a sweep's cluster: no statistical
+#: profiler (a look at the running task's stack every 10 ms), and the event loop's health
+#: check (the "tick", which also warns of a blocked loop) once a second, not every 20 ms.
+ADVISED = {"distributed.worker.profile.enabled": False,
+           "distributed.admin.tick.interval": "1s"}
+
+
+def local_cluster(advised: bool):
+    """A LocalCluster of WORKERS processes x 1 thread on 127.0.0.1, configured as
+    ADVISED, else with Dask's defaults."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(ADVISED if advised else {}):
+        return LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
+                            host="127.0.0.1", dashboard_address=None)
+
+
+def scale_child(samples: int, sweep_runs: int, out: Path, advised: bool) -> None:
     """In a process of its own (its peak RSS is the figure): plan `samples` runs; then, if
     sweep_runs, plan and run that many on a LocalCluster of WORKERS workers."""
     import resource
@@ -260,12 +313,9 @@ def scale_child(samples: int, sweep_runs: int, out: Path) -> None:
     res = {"plan_s": time.perf_counter() - t0, "planned": len(sweep.runs),
            "plan_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     if sweep_runs:
-        from distributed import LocalCluster
-
         del sweep
         sweep = load_spec(write_scale_spec(tmp, sweep_runs))
-        with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
-                          host="127.0.0.1", dashboard_address=None) as cluster:
+        with local_cluster(advised) as cluster:
             t = timed_sweep(sweep, Path(tempfile.mkdtemp(dir=tmp, prefix="scale-out-")),
                             scheduler=cluster.scheduler_address)
         res.update(sweep_runs=sweep_runs, sweep_s=t["wall"], rate=t["rate"],
@@ -274,13 +324,13 @@ def scale_child(samples: int, sweep_runs: int, out: Path) -> None:
     out.write_text(json.dumps(res))
 
 
-def scale(samples: int, sweep_runs: int) -> dict:
+def scale(samples: int, sweep_runs: int, advised: bool) -> dict:
     import subprocess
 
     with tempfile.TemporaryDirectory(prefix="bench_sweep-scale-") as tmp:
         out = Path(tmp) / "scale.json"
         subprocess.run([sys.executable, __file__, "--scale-child", str(samples),
-                        str(sweep_runs), str(out)], check=True)
+                        str(sweep_runs), str(out), str(int(advised))], check=True)
         return json.loads(out.read_text())
 
 
@@ -299,22 +349,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--short-runs", type=int, default=400,
                     help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
     ap.add_argument("--repeat", type=int, default=5,
-                    help="repeats of every sweep, interleaved (default 5)")
+                    help="repeats of every sweep of section 1, interleaved (default 5)")
+    ap.add_argument("--pairs", type=int, default=15,
+                    help="pairs of local-pool and Dask sweeps in section 2 (default 15)")
+    ap.add_argument("--dask-defaults", action="store_true",
+                    help="the clusters with Dask's default configuration, not the one "
+                         "docs/sweeps.md advises for sweeps (ADVISED)")
     ap.add_argument("--plan-samples", type=int, default=100_000,
                     help="samples planned in section 3 (default 100000)")
     ap.add_argument("--scale-runs", type=int, default=2000,
                     help=f"runs of {SCALE_STOP:g} s swept on a LocalCluster in section 3 "
                          "(default 2000; 0: none)")
-    ap.add_argument("--scale-child", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--scale-child", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.scale_child:
-        n, m, out = args.scale_child
-        scale_child(int(n), int(m), Path(out))
+        n, m, out, advised = args.scale_child
+        scale_child(int(n), int(m), Path(out), bool(int(advised)))
         return 0
-    if args.runs < 2 or args.short_runs < 2 or args.repeat < 1:
-        ap.error("--runs and --short-runs must be at least 2, --repeat at least 1")
-
-    from distributed import LocalCluster
+    if args.runs < 2 or args.short_runs < 2 or args.repeat < 1 or args.pairs < 1:
+        ap.error("--runs and --short-runs must be at least 2, --repeat and --pairs at "
+                 "least 1")
 
     from quadcosim.fmu.build import build_fmu
 
@@ -335,12 +389,11 @@ def main(argv: list[str] | None = None) -> int:
             r["local2"].append(timed_sweep(long_sweep, tmp / f"local2-{i}", workers=WORKERS))
         # 2
         t0 = time.perf_counter()
-        with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True,
-                          host="127.0.0.1", dashboard_address=None) as cluster:
+        with local_cluster(not args.dask_defaults) as cluster:
             cluster_start = time.perf_counter() - t0
             address = cluster.scheduler_address
             warm = timed_sweep(warm_sweep, tmp / "dask-warmup", scheduler=address)
-            for i in range(args.repeat):  # pairs back to back, in alternating order
+            for i in range(args.pairs):  # pairs back to back, in alternating order
                 for key, spec, local in (("local2c", long_sweep, True),
                                          ("dask", long_sweep, False),
                                          ("short_local", short_sweep, True),
@@ -348,14 +401,14 @@ def main(argv: list[str] | None = None) -> int:
                     r[key].append(timed_sweep(spec, tmp / f"{key}-{i}",
                                               **({"workers": WORKERS} if local else
                                                  {"scheduler": address})))
-    sc = scale(args.plan_samples, args.scale_runs)
+    sc = scale(args.plan_samples, args.scale_runs, not args.dask_defaults)
     total = time.perf_counter() - t_start
 
     print(f"Sweeps through quadcosim.cosim.sweep.run_sweep: {SPEC.name}, {args.runs} runs "
           f"(30 s flights); short spec on {SHORT_BASE.name}, {args.short_runs} runs "
           f"({SHORT_STOP:g} s flights)")
-    print(f"{args.repeat} repeats, interleaved; fresh output folder per sweep; no progress "
-          f"bar, no figures; FMU {fmu}")
+    print(f"section 1: {args.repeat} repeats, interleaved; section 2: {args.pairs} pairs; "
+          f"fresh output folder per sweep; no progress bar, no figures; FMU {fmu}")
     print(f"Python {platform.python_version()}, numpy {_version('numpy')}, fmpy "
           f"{_version('fmpy')}, distributed {_version('distributed')}, {platform.machine()}, "
           f"{os.cpu_count()} CPUs, {platform.platform()}")
@@ -392,8 +445,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # 2
     print()
-    print(f"2. Dask LocalCluster ({WORKERS} worker processes x 1 thread, 127.0.0.1) "
-          f"against the local pool of {WORKERS} workers")
+    config = "Dask's defaults" if args.dask_defaults else f"configured as ADVISED: {ADVISED}"
+    print(f"2. Dask LocalCluster ({WORKERS} worker processes x 1 thread, 127.0.0.1, "
+          f"{config}) against the local pool of {WORKERS} workers")
     print(f"cluster start (not counted): {cluster_start:.2f} s; first sweep on the new "
           f"cluster ({WARMUP_RUNS} short runs, not counted): {warm['wall']:.2f} s")
     for title, n, dask, local in (
@@ -405,12 +459,14 @@ def main(argv: list[str] | None = None) -> int:
         _sweep_rows("local pool", local)
         _sweep_rows("Dask      ", dask)
         print("-" * width)
-        share = _overhead_rows(dask, local, n)
+        share, lost = _overhead_rows(dask, local, n)
         if n == args.runs:
             verdict = "PASS" if share <= 0.10 else "FAIL"
             print(f"target: Dask's overhead per run at most 10 % of the local pool's time "
                   f"per run (median of the pairs, start-up included): {100 * share:.1f} %: "
                   f"{verdict}")
+            print(f"  of which the cores' time not in a run: {100 * lost:.1f} % (the rest: "
+                  "the runs' own CPU time, which the machine's drift moves most)")
         ratio = _ratio(dask, local, "rate")
         _row("rate Dask / local pool, start-up included", *ratio, fmt=".2f")
         _pid_note("local pool", local, WORKERS)
