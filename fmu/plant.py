@@ -102,7 +102,14 @@ def unpacked(fmu: str | os.PathLike, key: str | None = None) -> Path:
 def identity(model_description: str | os.PathLike) -> tuple[str, str]:
     """(guid, Co-Simulation model identifier) of a modelDescription.xml: what instantiation
     needs. The file is read up to its CoSimulation element only (fmpy's
-    read_model_description builds the whole description, about 10 ms, for two strings)."""
+    read_model_description builds the whole description, about 10 ms, for two strings),
+    once per file, size and modification time (0.5 ms and a thousand objects a plant)."""
+    st = os.stat(model_description)
+    return _identity(os.fspath(model_description), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _identity(model_description: str, size: int, mtime_ns: int) -> tuple[str, str]:
     import xml.etree.ElementTree as ET
 
     guid = None
@@ -149,6 +156,44 @@ def resolve(names: Iterable[str]) -> list[int]:
     return out
 
 
+#: Loaded FMU libraries with no instance, by (unpacked folder, guid, model identifier):
+#: fmpy FMU2Slave objects whose instance was freed but whose shared library was kept
+#: loaded, each with its FMI functions looked up. A new Plant of the same unpacked FMU
+#: takes one instead of loading the library and its functions again (1 ms a plant). An
+#: unpacked folder never changes (fmu.plant.unpacked), and the FMU keeps no state outside
+#: its instances (fmu/c has no variables at file scope), so a new instance on a kept
+#: library starts as on a fresh one.
+_IDLE: dict[tuple[str, str, str], list] = {}
+#: Idle libraries kept per FMU (as many as plants were closed at once, up to this).
+MAX_IDLE = 4
+
+
+def _take_slave(unzipdir: Path, guid: str, model_identifier: str, instance_name: str):
+    from fmpy.fmi2 import FMU2Slave
+
+    key = (str(unzipdir), guid, model_identifier)
+    try:
+        slave = _IDLE.get(key, []).pop()
+    except IndexError:
+        slave = FMU2Slave(guid=guid, unzipDirectory=str(unzipdir),
+                          modelIdentifier=model_identifier, instanceName=instance_name)
+        slave._quadcosim_key = key
+    slave.instanceName = instance_name
+    return slave
+
+
+def _give_back(slave) -> None:
+    """A slave whose instance is freed (or was never made): kept for the next plant, or
+    its library unloaded when enough are kept."""
+    slave.component = None
+    slave.callbacks = None
+    idle = _IDLE.setdefault(slave._quadcosim_key, [])
+    if len(idle) < MAX_IDLE:
+        idle.append(slave)
+    else:
+        slave.freeLibrary()
+
+
 class Plant:
     """The Quadrotor FMU, instantiated for Co-Simulation and initialized.
 
@@ -168,18 +213,14 @@ class Plant:
                  fmu: str | os.PathLike | None = None, instance_name: str = "plant",
                  start_time: float = 0.0):
         from fmpy.fmi1 import FMICallException
-        from fmpy.fmi2 import (
-            FMU2Slave,
-        )
 
         self._FMICallException = FMICallException
         self.messages: list[str] = []
+        self._alive = False
         path = Path(fmu) if fmu is not None else build_fmu()
         unzipdir = unpacked(path)
         guid, model_identifier = identity(unzipdir / "modelDescription.xml")
-        self._slave = FMU2Slave(guid=guid, unzipDirectory=str(unzipdir),
-                                modelIdentifier=model_identifier,
-                                instanceName=instance_name)
+        self._slave = _take_slave(unzipdir, guid, model_identifier, instance_name)
 
         def logger(env, name, status, category, message):
             self.messages.append(message.decode("utf-8", "replace"))
@@ -187,8 +228,11 @@ class Plant:
         self._callbacks = cb = fmi2_callbacks(logger)  # alive while the instance is
         self._motor_vrs = resolve(MOTOR_INPUTS)
         self.time = start_time
-        self._alive = False
-        self._call("fmi2Instantiate", self._slave.instantiate, callbacks=cb)
+        try:
+            self._call("fmi2Instantiate", self._slave.instantiate, callbacks=cb)
+        except BaseException:
+            _give_back(self._slave)
+            raise
         self._alive = True
         try:
             self._call("fmi2SetupExperiment", self._slave.setupExperiment, startTime=start_time)
@@ -369,7 +413,8 @@ class Plant:
         return self._call("fmi2DeSerializeFMUstate", self._slave.deSerializeFMUstate, data)
 
     def close(self) -> None:
-        """Terminate (if possible) and free the instance; safe to call twice."""
+        """Terminate (if possible) and free the instance, keeping the library loaded for
+        the next plant (``_IDLE``); safe to call twice."""
         if not self._alive:
             return
         self._alive = False
@@ -377,7 +422,8 @@ class Plant:
             self._slave.terminate()
         except Exception:
             pass
-        self._slave.freeInstance()
+        self._slave.fmi2FreeInstance(self._slave.component)
+        _give_back(self._slave)
 
     def __enter__(self) -> Plant:
         return self

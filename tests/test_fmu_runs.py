@@ -120,6 +120,76 @@ def test_instances_are_independent(fmu_path):
     assert inter_b != alone
 
 
+_FRESH_PROCESS = """
+import json, sys
+from quadcosim.fmu.plant import Plant
+fmu, start, commands, T, state = json.loads(sys.stdin.read())
+out = []
+with Plant(start, fmu=fmu) as plant:
+    for n, c in enumerate(commands):
+        plant.set_inputs(c)
+        plant.step_to((n + 1) * T)
+        out.append(plant.get(state))
+print(json.dumps(out))
+"""
+
+
+def test_a_kept_library_starts_a_plant_as_a_new_process_does(fmu_path):
+    """Closing a plant keeps its FMU's library loaded for the next one (fmu.plant._IDLE).
+    After a first plant that ends far from where the second starts, the second, on the
+    kept library, flies as a plant in a new process (a fresh load of the library) does, to
+    the bit: a state carried over, in the instance or in the library, would show."""
+    import json
+    import subprocess
+    import sys
+
+    commands = _piecewise_commands(42, seed=3).tolist()
+    start = {"z0": 0.0, "w_init": 0.0, "x0": 0.25}  # on the ground, motors still
+    with Plant({"z0": 3.0, "m": 0.6, "w_init": hover_speed()}, fmu=fmu_path) as first:
+        _run(first, [[w * 1.2 for w in c] for c in commands], 0, 42)
+        kept = first._slave
+    with Plant(start, fmu=fmu_path) as second:
+        assert second._slave is kept  # the library kept, not loaded again
+        here = _run(second, commands, 0, 42)
+    proc = subprocess.run([sys.executable, "-c", _FRESH_PROCESS], text=True, timeout=120,
+                          input=json.dumps([str(fmu_path), start, commands, T, STATE]),
+                          capture_output=True, check=True)
+    assert json.loads(proc.stdout) == here
+
+
+def test_kept_libraries_are_bounded(fmu_path):
+    from quadcosim.fmu import plant as plant_mod
+
+    plants = [Plant(fmu=fmu_path, instance_name=f"p{i}") for i in range(plant_mod.MAX_IDLE + 2)]
+    key = plants[0]._slave._quadcosim_key
+    assert len({id(p._slave) for p in plants}) == len(plants)  # none shares an instance
+    unloaded = []
+    for p in plants:
+        free = p._slave.freeLibrary
+        p._slave.freeLibrary = lambda free=free: unloaded.append(1) or free()
+        p.close()
+    assert len(plant_mod._IDLE[key]) == plant_mod.MAX_IDLE
+    assert len(unloaded) == 2
+    for s in plant_mod._IDLE[key]:
+        del s.freeLibrary  # the kept ones, back to the class's
+
+
+def test_identity_is_read_again_when_the_file_changes(fmu_path, tmp_path):
+    import os
+
+    from quadcosim.fmu.plant import identity, unpacked
+
+    md = tmp_path / "modelDescription.xml"
+    text = (unpacked(fmu_path) / "modelDescription.xml").read_text(encoding="utf-8")
+    md.write_text(text, encoding="utf-8")
+    guid, model = identity(md)
+    assert f'guid="{guid}"' in text and model == "Quadrotor"
+    md.write_text(text.replace(guid, "{changed}"), encoding="utf-8")
+    st = md.stat()
+    os.utime(md, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # whatever the clock's grain
+    assert identity(md) == ("{changed}", "Quadrotor")
+
+
 def test_variable_communication_steps(fmu_path):
     """Steps of T, 2T and T/2 land where steps of T/2 do: RK4 at the same solver step."""
     wh = hover_speed()
