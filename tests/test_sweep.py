@@ -825,6 +825,39 @@ def test_dask_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fmu
     same_table(tmp_path / "local", tmp_path / "dask")
 
 
+def test_local_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fmu_path,
+                                                                    monkeypatch):
+    """The local pool's tasks carry several runs once a run's time is known; a worker
+    killed with chunks in flight loses nothing: every run once, and the table of a sweep
+    of one run per task."""
+    from quadcosim.cosim.sweep import backends
+
+    sweep = load_spec(write_spec(tmp_path, SHORT))
+    real = backends.chunk_size
+    monkeypatch.setattr(backends, "chunk_size", lambda *args: 1)
+    run_sweep(sweep, tmp_path / "single", workers=2, progress=False, figures=False)
+    sizes = []
+
+    def recorded(*args):
+        sizes.append(real(*args))
+        return sizes[-1]
+
+    monkeypatch.setattr(backends, "chunk_size", recorded)
+    killed, logs = [], []
+
+    def kill_one(rec):  # its process is busy with the rest of a chunk, or the next one
+        if len(sizes) > 2 and max(sizes) > 1 and not killed:
+            os.kill(rec["pid"], signal.SIGKILL)
+            killed.append(rec["pid"])
+
+    out = run_sweep(sweep, tmp_path / "chunks", workers=2, progress=False, figures=False,
+                    on_result=kill_one, log=logs.append)
+    assert max(sizes) > 1 and killed and any("died" in m for m in logs), (sizes, logs)
+    assert out.executed == 48
+    assert sorted(jsonl_keys(tmp_path / "chunks")) == sorted(r.key for r in sweep.runs)
+    same_table(tmp_path / "single", tmp_path / "chunks")
+
+
 def test_the_chunk_size_follows_the_run_time():
     from quadcosim.cosim.sweep.backends import TASK_SECONDS, chunk_size
 
@@ -832,6 +865,7 @@ def test_the_chunk_size_follows_the_run_time():
     assert chunk_size(TASK_SECONDS * 3, 10_000, 2) == 1  # long runs: one a task
     assert chunk_size(TASK_SECONDS / 1000, 80, 2) == 10  # the tail spreads over workers
     assert chunk_size(0.0, 3, 4) == 1
+    assert chunk_size(0.01, 10_000, 2, seconds=0.1) == 10  # the local pool's
 
 
 def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch):

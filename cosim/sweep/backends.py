@@ -13,7 +13,7 @@ from .spec import Run, SpecError
 from .worker import (
     WorkerMismatch,
     _error_metrics,
-    _pool_execute,
+    _pool_execute_chunk,
     _pool_init,
     execute,
     execute_chunk,
@@ -35,16 +35,29 @@ def local_workers(workers: int | None = None) -> int:
 
 def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                log: Callable[[str], None]) -> None:
-    """A process pool on this machine. A pool whose worker died is replaced and the runs
-    it held are retried after the others, each on its own (nothing else in flight), so
-    that a run which kills its worker is the only one blamed: MAX_ATTEMPTS deaths and it
-    is an error row."""
+    """A process pool on this machine. A task carries a chunk of runs (:func:`chunk_size`
+    with LOCAL_TASK_SECONDS: one run per task until a run's time is known). A pool whose
+    worker died is replaced and the runs it held are retried after the others, each on
+    its own (nothing else in flight), so that a run which kills its worker is the only
+    one blamed: MAX_ATTEMPTS deaths and it is an error row."""
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
     queue = list(reversed(runs))  # pop() from the end: run order
     attempts: dict[str, int] = {}
+    times: list[float] = []
     ctx = _mp_context()
+
+    def next_chunk() -> list[Run]:
+        if attempts.get(queue[-1].key):
+            return [queue.pop()]  # a suspect: alone
+        size = chunk_size(statistics.median(times), len(queue), workers,
+                          LOCAL_TASK_SECONDS) if len(times) >= min(workers, len(runs)) else 1
+        chunk = []
+        while queue and len(chunk) < size and not attempts.get(queue[-1].key):
+            chunk.append(queue.pop())
+        return chunk
+
     while queue:
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
                                    initargs=(context,))
@@ -55,33 +68,39 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                 while queue and len(inflight) < 2 * workers and not broken:
                     if attempts.get(queue[-1].key) and inflight:
                         break  # a suspect runs alone
-                    run = queue.pop()
+                    chunk = next_chunk()
                     try:
-                        inflight[pool.submit(_pool_execute, run.overrides)] = run
+                        fut = pool.submit(_pool_execute_chunk, [r.overrides for r in chunk])
                     except BrokenProcessPool:
-                        queue.append(run)
+                        queue.extend(reversed(chunk))
                         broken = True
+                    else:
+                        inflight[fut] = chunk
                 if not inflight:
                     break
                 finished, _ = wait(inflight, return_when=FIRST_COMPLETED)
                 for fut in finished:
-                    run = inflight.pop(fut)
+                    chunk = inflight.pop(fut)
                     try:
-                        result = fut.result()
+                        results = fut.result()
                     except WorkerMismatch as e:
                         raise SpecError([str(e)]) from None
                     except BrokenProcessPool:
                         broken = True
-                        attempts[run.key] = attempts.get(run.key, 0) + 1
-                        if attempts[run.key] >= MAX_ATTEMPTS:
-                            done(run, {"metrics": _error_metrics(
-                                f"its worker process died {MAX_ATTEMPTS} times while "
-                                "running it"), "wall_time": None, "cpu_time": None,
-                                "pid": None, "retry": True})
-                        else:
-                            queue.insert(0, run)  # after the others
+                        for run in chunk:
+                            attempts[run.key] = attempts.get(run.key, 0) + 1
+                            if attempts[run.key] >= MAX_ATTEMPTS:
+                                done(run, {"metrics": _error_metrics(
+                                    f"its worker process died {MAX_ATTEMPTS} times while "
+                                    "running it"), "wall_time": None, "cpu_time": None,
+                                    "pid": None, "retry": True})
+                            else:
+                                queue.insert(0, run)  # after the others
                         continue
-                    done(run, result)
+                    for run, result in zip(chunk, results, strict=True):
+                        if result.get("wall_time") is not None:
+                            times.append(result["wall_time"])
+                        done(run, result)
                 if broken and not inflight:
                     break
         except BaseException:
@@ -205,10 +224,15 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
 
 #: A Dask task carries about this much work [s] once a run's time is known.
 TASK_SECONDS = 0.5
+#: A local pool's task: less, so that Ctrl-C loses little (the runs of the chunks in
+#: flight) and the progress bar moves; enough that the pool's queues and pipes cost a
+#: run a few hundredths of a millisecond instead of half of one.
+LOCAL_TASK_SECONDS = 0.1
 
 
-def chunk_size(run_seconds: float, remaining: int, slots: int) -> int:
-    """Runs per Dask task: about TASK_SECONDS of work, at most a quarter of the remaining
-    runs per worker thread (so that the last tasks spread over the workers), at least 1."""
-    by_time = int(TASK_SECONDS / max(run_seconds, 1e-6))
+def chunk_size(run_seconds: float, remaining: int, slots: int,
+               seconds: float = TASK_SECONDS) -> int:
+    """Runs per task: about ``seconds`` of work, at most a quarter of the remaining runs
+    per worker thread (so that the last tasks spread over the workers), at least 1."""
+    by_time = int(seconds / max(run_seconds, 1e-6))
     return max(1, min(by_time, remaining // (4 * slots)))

@@ -142,5 +142,5 @@ def _pool_init(context: dict) -> None:
     _CONTEXT.update(context)
 
 
-def _pool_execute(overrides) -> dict:
-    return execute(overrides, _CONTEXT)
+def _pool_execute_chunk(chunk: list[tuple[str, ...]]) -> list[dict]:
+    return [execute(overrides, _CONTEXT) for overrides in chunk]
