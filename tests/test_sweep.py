@@ -813,7 +813,7 @@ def test_dask_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fmu
         pids = list(client.run(os.getpid).values())
 
         def kill_one(rec):
-            if len(sizes) > 2 and max(sizes) > 1 and not killed:
+            if sizes and max(sizes) > 1 and not killed:
                 os.kill(pids[0], signal.SIGKILL)
                 killed.append(pids[0])
 
@@ -846,7 +846,7 @@ def test_local_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fm
     killed, logs = [], []
 
     def kill_one(rec):  # its process is busy with the rest of a chunk, or the next one
-        if len(sizes) > 2 and max(sizes) > 1 and not killed:
+        if sizes and max(sizes) > 1 and not killed:
             os.kill(rec["pid"], signal.SIGKILL)
             killed.append(rec["pid"])
 
@@ -863,9 +863,24 @@ def test_the_chunk_size_follows_the_run_time():
 
     assert chunk_size(TASK_SECONDS / 10, 10_000, 2) == 10  # about TASK_SECONDS a task
     assert chunk_size(TASK_SECONDS * 3, 10_000, 2) == 1  # long runs: one a task
-    assert chunk_size(TASK_SECONDS / 1000, 80, 2) == 10  # the tail spreads over workers
-    assert chunk_size(0.0, 3, 4) == 1
+    assert chunk_size(TASK_SECONDS / 100, 200, 2) == 50  # the tail spreads over workers
+    assert chunk_size(TASK_SECONDS / 100, 20, 2) == 12  # down to an eighth of a task
+    assert chunk_size(TASK_SECONDS / 100, 5, 2) == 5  # never more than remain
+    assert chunk_size(TASK_SECONDS / 5, 3, 4) == 1  # long runs at the end: one a task
     assert chunk_size(0.01, 10_000, 2, seconds=0.1) == 10  # the local pool's
+
+
+def test_a_sweep_tail_is_not_a_run_per_task():
+    """The number of tasks of the study's 500 runs (12 ms each) on two workers: the
+    chunks of about TASK_SECONDS, then a tail that halves the remaining runs per worker
+    down to an eighth of a chunk, not one-run tasks. Counted by walking the rule."""
+    from quadcosim.cosim.sweep.backends import chunk_size
+
+    remaining, tasks = 500 - 4, 4  # the first runs one per task, to time a run
+    while remaining:
+        remaining -= chunk_size(0.012, remaining, 2)
+        tasks += 1
+    assert tasks <= 26, tasks
 
 
 def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch):

@@ -232,7 +232,12 @@ LOCAL_TASK_SECONDS = 0.1
 
 def chunk_size(run_seconds: float, remaining: int, slots: int,
                seconds: float = TASK_SECONDS) -> int:
-    """Runs per task: about ``seconds`` of work, at most a quarter of the remaining runs
-    per worker thread (so that the last tasks spread over the workers), at least 1."""
+    """Runs per task: about ``seconds`` of work; toward the end at most half the remaining
+    runs per worker thread (each holds two tasks), so that the last tasks spread over the
+    workers, but not less than an eighth of ``seconds`` of work: a task costs the
+    scheduler, the client and the worker some 9 ms of processor time together on Dask
+    (about as much as a run of the study), which a tail of one-run tasks would pay again
+    and again. At least 1, at most ``remaining``."""
     by_time = int(seconds / max(run_seconds, 1e-6))
-    return max(1, min(by_time, remaining // (4 * slots)))
+    spread = max(remaining // (2 * slots), by_time // 8)
+    return max(1, min(by_time, spread, remaining))
