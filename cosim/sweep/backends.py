@@ -48,15 +48,8 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
     times: list[float] = []
     ctx = _mp_context()
 
-    def next_chunk() -> list[Run]:
-        if attempts.get(queue[-1].key):
-            return [queue.pop()]  # a suspect: alone
-        size = chunk_size(statistics.median(times), len(queue), workers,
-                          LOCAL_TASK_SECONDS) if len(times) >= min(workers, len(runs)) else 1
-        chunk = []
-        while queue and len(chunk) < size and not attempts.get(queue[-1].key):
-            chunk.append(queue.pop())
-        return chunk
+    def suspect(run: Run) -> bool:
+        return bool(attempts.get(run.key))
 
     while queue:
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
@@ -66,9 +59,10 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
         try:
             while queue or inflight:
                 while queue and len(inflight) < 2 * workers and not broken:
-                    if attempts.get(queue[-1].key) and inflight:
+                    if suspect(queue[-1]) and inflight:
                         break  # a suspect runs alone
-                    chunk = next_chunk()
+                    chunk = _take_chunk(queue, times, workers, len(runs), LOCAL_TASK_SECONDS,
+                                        suspect)
                     try:
                         fut = pool.submit(_pool_execute_chunk, [r.overrides for r in chunk])
                     except BrokenProcessPool:
@@ -90,10 +84,8 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
                         for run in chunk:
                             attempts[run.key] = attempts.get(run.key, 0) + 1
                             if attempts[run.key] >= MAX_ATTEMPTS:
-                                done(run, {"metrics": _error_metrics(
-                                    f"its worker process died {MAX_ATTEMPTS} times while "
-                                    "running it"), "wall_time": None, "cpu_time": None,
-                                    "pid": None, "retry": True})
+                                done(run, _died(f"its worker process died {MAX_ATTEMPTS} "
+                                                "times while running it"))
                             else:
                                 queue.insert(0, run)  # after the others
                         continue
@@ -188,9 +180,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
             # work (the scheduler's cost per task shared by the runs of a chunk), small
             # enough that every worker has several tasks to take
             while queue and len(inflight) < 2 * slots:
-                size = chunk_size(statistics.median(times), len(queue), slots) \
-                    if len(times) >= min(slots, len(runs)) else 1
-                submit([queue.pop() for _ in range(min(size, len(queue)))])
+                submit(_take_chunk(queue, times, slots, len(runs), TASK_SECONDS))
 
         try:
             refill()
@@ -203,9 +193,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                         for run in chunk:
                             submit([run])
                         continue
-                    result = {"metrics": _error_metrics(f"its workers died while running it "
-                                                        f"({e})"),
-                              "wall_time": None, "cpu_time": None, "pid": None, "retry": True}
+                    result = _died(f"its workers died while running it ({e})")
                 except Exception as e:  # the cluster, not the run: stop, keep what is done
                     raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
                         from None
@@ -220,6 +208,28 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
             with contextlib.suppress(Exception):
                 client.cancel([f for f, _ in inflight.values()], force=True)
             raise
+
+
+def _died(message: str) -> dict:
+    """The result of a run whose workers died: an error row, to be retried by a rerun."""
+    return {"metrics": _error_metrics(message), "wall_time": None, "cpu_time": None,
+            "pid": None, "retry": True}
+
+
+def _take_chunk(queue: list[Run], times: list[float], slots: int, planned: int,
+                seconds: float, suspect: Callable[[Run], bool] | None = None) -> list[Run]:
+    """The next task's runs, popped from the end of ``queue``: one run until ``slots`` runs
+    (or all ``planned``) have their time in ``times``, then :func:`chunk_size` of their
+    median. A run for which ``suspect`` holds ends a chunk, and is taken alone when it
+    comes first."""
+    if suspect is not None and suspect(queue[-1]):
+        return [queue.pop()]
+    size = chunk_size(statistics.median(times), len(queue), slots, seconds) \
+        if len(times) >= min(slots, planned) else 1
+    chunk: list[Run] = []
+    while queue and len(chunk) < size and not (suspect is not None and suspect(queue[-1])):
+        chunk.append(queue.pop())
+    return chunk
 
 
 #: A Dask task carries about this much work [s] once a run's time is known.
