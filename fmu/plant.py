@@ -168,16 +168,19 @@ _IDLE: dict[tuple[str, str, str], list] = {}
 MAX_IDLE = 4
 
 
+def _slave_key(slave) -> tuple[str, str, str]:
+    """A loaded FMU's key in ``_IDLE``, from what fmpy keeps of it."""
+    return slave.unzipDirectory, slave.guid, slave.modelIdentifier
+
+
 def _take_slave(unzipdir: Path, guid: str, model_identifier: str, instance_name: str):
     from fmpy.fmi2 import FMU2Slave
 
-    key = (str(unzipdir), guid, model_identifier)
     try:
-        slave = _IDLE.get(key, []).pop()
+        slave = _IDLE.get((str(unzipdir), guid, model_identifier), []).pop()
     except IndexError:
         slave = FMU2Slave(guid=guid, unzipDirectory=str(unzipdir),
                           modelIdentifier=model_identifier, instanceName=instance_name)
-        slave._quadcosim_key = key
     slave.instanceName = instance_name
     return slave
 
@@ -187,7 +190,7 @@ def _give_back(slave) -> None:
     its library unloaded when enough are kept."""
     slave.component = None
     slave.callbacks = None
-    idle = _IDLE.setdefault(slave._quadcosim_key, [])
+    idle = _IDLE.setdefault(_slave_key(slave), [])
     if len(idle) < MAX_IDLE:
         idle.append(slave)
     else:

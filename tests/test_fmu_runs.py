@@ -161,7 +161,7 @@ def test_kept_libraries_are_bounded(fmu_path):
     from quadcosim.fmu import plant as plant_mod
 
     plants = [Plant(fmu=fmu_path, instance_name=f"p{i}") for i in range(plant_mod.MAX_IDLE + 2)]
-    key = plants[0]._slave._quadcosim_key
+    key = plant_mod._slave_key(plants[0]._slave)
     assert len({id(p._slave) for p in plants}) == len(plants)  # none shares an instance
     unloaded = []
     for p in plants:
