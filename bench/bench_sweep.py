@@ -65,7 +65,7 @@ repeats (best: the highest rate, the lowest time).
 
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
-about 6 minutes on two cores (the default --runs is the study's own 500 runs: with
+about 4 minutes on two cores (the default --runs is the study's own 500 runs: with
 fewer, the fixed cost of a sweep and the machine's noise weigh more; 200 runs gave
 speed-ups from 1.76 to 2.01 over four runs of the benchmark).
 
@@ -255,8 +255,9 @@ def _overhead_rows(dask: list[dict], local: list[dict], n: int) -> tuple[float, 
     for label, rows in (("local pool", local), ("Dask      ", dask)):
         _row(f"{label}: ms per run of the cores' time not in a run",
              *_bm([r["lost"] * 1e3 for r in rows], high=False), fmt=".2f")
-    lost = statistics.median(_paired(dask, local, "lost"))
-    q1, q3 = _quartiles(_paired(dask, local, "lost"))
+    lost_diffs = _paired(dask, local, "lost")
+    lost = statistics.median(lost_diffs)
+    q1, q3 = _quartiles(lost_diffs)
     print(f"{'  Dask - local pool (median of the pairs)':<64} {'':>9} {lost * 1e3:>9.2f}")
     print(f"  (quartiles {q1 * 1e3:.2f} .. {q3 * 1e3:.2f}; the cores' time not in a run: "
           f"{WORKERS} x wall - the runs' thread CPU time, per run and core)")
