@@ -199,11 +199,11 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                         from None
                 fut.release()
                 results = result if len(chunk) > 1 else [result]
+                times.extend(res["wall_time"] for res in results
+                             if res.get("wall_time") is not None)
+                refill()  # before the records are written: a worker may be waiting
                 for run, res in zip(chunk, results, strict=True):
-                    if res.get("wall_time") is not None:
-                        times.append(res["wall_time"])
                     done(run, res)
-                refill()
         except BaseException:
             with contextlib.suppress(Exception):
                 client.cancel([f for f, _ in inflight.values()], force=True)
@@ -232,8 +232,10 @@ def _take_chunk(queue: list[Run], times: list[float], slots: int, planned: int,
     return chunk
 
 
-#: A Dask task carries about this much work [s] once a run's time is known.
-TASK_SECONDS = 0.5
+#: A Dask task carries about this much work [s] once a run's time is known: a task costs
+#: the scheduler, the client and the worker some 9 to 15 ms of processor time together
+#: (see chunk_size), and Ctrl-C loses the runs of the tasks in flight (two per worker).
+TASK_SECONDS = 1.0
 #: A local pool's task: less, so that Ctrl-C loses little (the runs of the chunks in
 #: flight) and the progress bar moves; enough that the pool's queues and pipes cost a
 #: run a few hundredths of a millisecond instead of half of one.
@@ -244,10 +246,11 @@ def chunk_size(run_seconds: float, remaining: int, slots: int,
                seconds: float = TASK_SECONDS) -> int:
     """Runs per task: about ``seconds`` of work; toward the end at most half the remaining
     runs per worker thread (each holds two tasks), so that the last tasks spread over the
-    workers, but not less than an eighth of ``seconds`` of work: a task costs the
-    scheduler, the client and the worker some 9 ms of processor time together on Dask
-    (about as much as a run of the study), which a tail of one-run tasks would pay again
-    and again. At least 1, at most ``remaining``."""
+    workers, but not less than an eighth of ``seconds`` of work, nor leaving less than
+    that behind: a task costs the scheduler, the client and the worker some 9 to 15 ms of
+    processor time together on Dask (about as much as a run of the study), which a tail
+    of one-run tasks would pay again and again. At least 1, at most ``remaining``."""
     by_time = int(seconds / max(run_seconds, 1e-6))
-    spread = max(remaining // (2 * slots), by_time // 8)
-    return max(1, min(by_time, spread, remaining))
+    least = by_time // 8
+    size = max(1, min(by_time, max(remaining // (2 * slots), least), remaining))
+    return remaining if remaining - size < least else size
