@@ -61,7 +61,8 @@ repeats (best: the highest rate, the lowest time).
    --plan-samples samples (default 100,000) of robustness.toml's 11 sampled axes (target:
    100,000 under 2 s), then a sweep of --scale-runs runs (default 2,000) of 2 s flights on
    a LocalCluster of 2 workers (as in section 2): its time, rate and the process's peak
-   RSS, and the time 100,000 runs would take at that rate.
+   RSS (ru_maxrss, in MiB), and the time 100,000 runs would take at that rate; with
+   --scale-runs 100000 (about 3 minutes more), the target: peak RSS under 1 GiB.
 
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
@@ -496,8 +497,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{sc['run_s'] * 1e3:.1f} ms a run in a worker), peak RSS of the sweep's "
               f"process {sc['sweep_rss_mb']:.0f} MB (planning {sc['plan_rss_mb']:.0f} MB of "
               f"{sc['planned']:,} runs included)")
-        print(f"at that rate 100,000 runs take {100_000 * per / 60:.0f} min "
-              f"(extrapolated, not run)")
+        if sc["sweep_runs"] >= 100_000:
+            print(f"target: a 100,000-run sweep with a peak RSS under 1 GiB: "
+                  f"{'PASS' if sc['sweep_rss_mb'] < 1024 else 'FAIL'}")
+        else:
+            print(f"at that rate 100,000 runs take {100_000 * per / 60:.0f} min "
+                  f"(extrapolated, not run; --scale-runs 100000 runs them)")
     sys.stdout.flush()
     return 0
 
