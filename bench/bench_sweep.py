@@ -487,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     width = _head(f"3. scale: {SPEC.name}'s 11 sampled axes, {SCALE_STOP:g} s flights, "
                   "each in a process of its own")
     print(f"planning {sc['planned']:,} runs: {sc['plan_s']:.2f} s, peak RSS "
-          f"{sc['plan_rss_mb']:.0f} MB")
+          f"{sc['plan_rss_mb']:.0f} MiB")
     print(f"target: planning 100,000 runs under 2 s: "
           f"{'PASS' if sc['planned'] >= 100_000 and sc['plan_s'] < 2 else 'FAIL'}")
     if args.scale_runs:
@@ -495,10 +495,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"a sweep of {sc['sweep_runs']:,} runs on a LocalCluster ({WORKERS} x 1 "
               f"thread): {sc['sweep_s']:.1f} s ({sc['rate']:.0f} runs/s, "
               f"{sc['run_s'] * 1e3:.1f} ms a run in a worker), peak RSS of the sweep's "
-              f"process {sc['sweep_rss_mb']:.0f} MB (planning {sc['plan_rss_mb']:.0f} MB of "
+              f"process {sc['sweep_rss_mb']:.0f} MiB (planning {sc['plan_rss_mb']:.0f} MiB of "
               f"{sc['planned']:,} runs included)")
         if sc["sweep_runs"] >= 100_000:
-            print(f"target: a 100,000-run sweep with a peak RSS under 1 GiB: "
+            print(f"target: a 100,000-run sweep with a peak RSS under 1 GiB, planning "
+                  f"included: "
                   f"{'PASS' if sc['sweep_rss_mb'] < 1024 else 'FAIL'}")
         else:
             print(f"at that rate 100,000 runs take {100_000 * per / 60:.0f} min "

@@ -866,25 +866,34 @@ def test_the_chunk_size_follows_the_run_time():
     assert chunk_size(TASK_SECONDS / 100, 200, 2) == 50  # the tail spreads over workers
     assert chunk_size(TASK_SECONDS / 100, 40, 2) == 12  # down to an eighth of a task
     assert chunk_size(TASK_SECONDS / 100, 20, 2) == 20  # leaving no less than that
+    assert chunk_size(TASK_SECONDS / 100, 24, 2) == 12  # 12 left: as many as the least
+    assert chunk_size(TASK_SECONDS / 100, 23, 2) == 23
     assert chunk_size(TASK_SECONDS / 100, 5, 2) == 5  # never more than remain
     assert chunk_size(TASK_SECONDS / 5, 3, 4) == 1  # long runs at the end: one a task
     assert chunk_size(0.01, 10_000, 2, seconds=0.1) == 10  # the local pool's
 
 
 def test_a_sweep_tail_is_not_a_run_per_task():
-    """The tasks of the study's 500 runs (12 ms each) on two workers: the first runs one
-    per task, to time a run, then chunks of about TASK_SECONDS, then a tail that halves
-    the remaining runs per worker down to an eighth of a chunk, not one-run tasks, and
-    no smaller task after it. Counted by walking the rule."""
-    from quadcosim.cosim.sweep.backends import TASK_SECONDS, chunk_size
+    """The tasks of the study's 500 runs (12 ms each) on two workers, as the backends take
+    them (two tasks per worker in flight; a task done, the next one taken): one run per
+    task until two runs have their time, chunks of about TASK_SECONDS, then a tail that
+    halves the remaining runs per worker down to an eighth of a chunk, not one-run
+    tasks, and no smaller task after it."""
+    from quadcosim.cosim.sweep.backends import TASK_SECONDS, _take_chunk
 
-    remaining, sizes = 500 - 4, []
-    while remaining:
-        sizes.append(chunk_size(0.012, remaining, 2))
-        remaining -= sizes[-1]
-    assert 4 + len(sizes) <= 17, sizes
-    assert sizes[:-1] == sorted(sizes[:-1], reverse=True), sizes
-    assert min(sizes) >= int(TASK_SECONDS / 0.012) // 8, sizes
+    queue, times, sizes, inflight = list(range(500)), [], [], []
+    while queue or inflight:
+        while queue and len(inflight) < 4:
+            inflight.append(_take_chunk(queue, times, 2, 500, TASK_SECONDS))
+            sizes.append(len(inflight[-1]))
+        times += [0.012] * len(inflight.pop(0))
+    assert sum(sizes) == 500
+    assert len(sizes) <= 18, sizes
+    chunks = [n for n in sizes if n > 1]
+    probes = len(sizes) - len(chunks)
+    assert sizes[:probes] == [1] * probes and probes <= 5, sizes
+    assert chunks[:-1] == sorted(chunks[:-1], reverse=True), sizes
+    assert min(chunks) >= int(TASK_SECONDS / 0.012) // 8, sizes
 
 
 def test_the_table_written_in_batches_is_the_table(small, tmp_path, monkeypatch):

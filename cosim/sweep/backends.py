@@ -199,11 +199,11 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                         from None
                 fut.release()
                 results = result if len(chunk) > 1 else [result]
-                times.extend(res["wall_time"] for res in results
-                             if res.get("wall_time") is not None)
-                refill()  # before the records are written: a worker may be waiting
                 for run, res in zip(chunk, results, strict=True):
+                    if res.get("wall_time") is not None:
+                        times.append(res["wall_time"])
                     done(run, res)
+                refill()
         except BaseException:
             with contextlib.suppress(Exception):
                 client.cancel([f for f, _ in inflight.values()], force=True)
@@ -234,7 +234,8 @@ def _take_chunk(queue: list[Run], times: list[float], slots: int, planned: int,
 
 #: A Dask task carries about this much work [s] once a run's time is known: a task costs
 #: the scheduler, the client and the worker some 9 to 15 ms of processor time together
-#: (see chunk_size), and Ctrl-C loses the runs of the tasks in flight (two per worker).
+#: (see chunk_size), and Ctrl-C loses the runs of the tasks in flight (two per worker
+#: thread).
 TASK_SECONDS = 1.0
 #: A local pool's task: less, so that Ctrl-C loses little (the runs of the chunks in
 #: flight) and the progress bar moves; enough that the pool's queues and pipes cost a
