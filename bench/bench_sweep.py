@@ -66,11 +66,11 @@ repeats (best: the highest rate, the lowest time).
 
 Timing is printed, never asserted: the script exits 0 unless a sweep fails (a run with
 status "error", or fewer runs executed than planned). The whole default benchmark takes
-about 4 minutes on two cores (the default --runs is the study's own 500 runs: with
+about 5 minutes on two cores (the default --runs is the study's own 500 runs: with
 fewer, the fixed cost of a sweep and the machine's noise weigh more; 200 runs gave
 speed-ups from 1.76 to 2.01 over four runs of the benchmark).
 
-    python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 5] [--pairs 15]
+    python bench/bench_sweep.py [--runs 500] [--short-runs 400] [--repeat 5] [--pairs 25]
                                 [--dask-defaults] [--plan-samples 100000]
                                 [--scale-runs 2000]
 """
@@ -352,8 +352,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"runs of {SHORT_STOP:g} s per short sweep (default 400)")
     ap.add_argument("--repeat", type=int, default=5,
                     help="repeats of every sweep of section 1, interleaved (default 5)")
-    ap.add_argument("--pairs", type=int, default=15,
-                    help="pairs of local-pool and Dask sweeps in section 2 (default 15)")
+    ap.add_argument("--pairs", type=int, default=25,
+                    help="pairs of local-pool and Dask sweeps in section 2 (default 25)")
     ap.add_argument("--dask-defaults", action="store_true",
                     help="the clusters with Dask's default configuration, not the one "
                          "docs/sweeps.md advises for sweeps (ADVISED)")
