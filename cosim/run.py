@@ -416,8 +416,16 @@ def summary_json(summary: dict) -> str:
 class RunOutput:
     result: RunResult
     summary: dict
-    data: dict[str, list[float]]
+    recorder: Recorder = field(repr=False)
     files: list[Path] = field(default_factory=list)
+
+    @property
+    def data(self) -> dict[str, list[float]]:
+        """The recorded columns as lists of floats, made when first asked for: a sweep's
+        run needs only the summary, and the lists (a column of floats per output) cost
+        the run about a twentieth of its time, most of it the garbage collector's,
+        which traverses them while they are young."""
+        return self.recorder.data
 
 
 def run_scenario(scenario: Scenario, out_dir: str | Path | None = None, *,
@@ -494,4 +502,4 @@ def _run(scenario, out_dir, realtime, progress, figures, observers, fmu,
         files.append(out / "summary.json")
         if drawing and wait_figures:
             files += figures.wait()
-    return RunOutput(result, summary, recorder.data, files)
+    return RunOutput(result, summary, recorder, files)

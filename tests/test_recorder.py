@@ -312,3 +312,21 @@ def test_a_run_writes_its_text_where_its_pace_and_length_ask(tmp_path):
     for n in (LONG_RUN, None):  # None: until stopped
         long = run_recorder(path, COLUMNS, None, n)
         assert long.background
+
+
+def test_a_runs_lists_are_made_when_asked_for_and_hold_the_file(tmp_path):
+    """run_scenario hands back the recorder, not its columns as lists (a sweep's runs
+    only read the summary); out.data makes them on first use, and they are the columns
+    of results.csv as numpy reads the file back."""
+    import numpy as np
+
+    from quadcosim.cosim.run import run_scenario
+
+    s = load(SCENARIOS / "hover.toml", stop_time=2.0)
+    out = run_scenario(s, tmp_path, progress=False, figures=False)
+    assert out.recorder._lists is None  # nothing converted by the run itself
+    table = np.genfromtxt(tmp_path / "results.csv", delimiter=",", names=True)
+    assert list(out.data) == list(table.dtype.names)
+    for name in table.dtype.names:
+        assert out.data[name] == table[name].tolist(), name
+    assert out.data is out.data  # made once
