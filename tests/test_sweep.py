@@ -873,6 +873,26 @@ def test_the_chunk_size_follows_the_run_time():
     assert chunk_size(0.01, 10_000, 2, seconds=0.1) == 10  # the local pool's
 
 
+def test_the_chunk_size_follows_the_latest_runs_times():
+    """The runs got ten times faster: the next chunk is sized from the latest RECENT_RUNS
+    times, not from the median of all of them (which sorting every time so far for each
+    task would also make slow)."""
+    from quadcosim.cosim.sweep.backends import (
+        RECENT_RUNS,
+        TASK_SECONDS,
+        _recent_times,
+        _take_chunk,
+        chunk_size,
+    )
+
+    times = _recent_times()
+    times.extend([TASK_SECONDS / 10] * RECENT_RUNS)
+    times.extend([TASK_SECONDS / 100] * RECENT_RUNS)
+    queue = list(range(10_000))
+    chunk = _take_chunk(queue, times, 2, 10_000, TASK_SECONDS)
+    assert len(chunk) == chunk_size(TASK_SECONDS / 100, 10_000, 2) == 100
+
+
 def test_a_sweep_tail_is_not_a_run_per_task():
     """The tasks of the study's 500 runs (12 ms each) on two workers, as the backends take
     them (two tasks per worker in flight; a task done, the next one taken): one run per

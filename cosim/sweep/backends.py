@@ -6,6 +6,7 @@ import contextlib
 import os
 import signal
 import statistics
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -45,7 +46,7 @@ def _run_local(runs: list[Run], context: dict, workers: int, done: Done,
 
     queue = list(reversed(runs))  # pop() from the end: run order
     attempts: dict[str, int] = {}
-    times: list[float] = []
+    times = _recent_times()
     ctx = _mp_context()
 
     def suspect(run: Run) -> bool:
@@ -162,7 +163,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
         queue = list(reversed(runs))  # pop() from the end: run order
         inflight: dict[str, tuple] = {}  # future key -> (future, runs)
         pending = as_completed()
-        times: list[float] = []
+        times = _recent_times()
 
         def submit(chunk: list[Run]) -> None:
             if len(chunk) == 1:
@@ -216,7 +217,18 @@ def _died(message: str) -> dict:
             "pid": None, "retry": True}
 
 
-def _take_chunk(queue: list[Run], times: list[float], slots: int, planned: int,
+#: The chunk sizes follow the median time of this many of the latest runs.
+RECENT_RUNS = 1000
+
+
+def _recent_times() -> deque[float]:
+    """Where a backend keeps its runs' times for :func:`_take_chunk`: the latest
+    RECENT_RUNS. The median of every time so far, sorted again for each task, took the
+    sweep's process 19 s over a 100,000-run local sweep of 2.9 ms runs (0.2 s so)."""
+    return deque(maxlen=RECENT_RUNS)
+
+
+def _take_chunk(queue: list[Run], times: deque[float], slots: int, planned: int,
                 seconds: float, suspect: Callable[[Run], bool] | None = None) -> list[Run]:
     """The next task's runs, popped from the end of ``queue``: one run until ``slots`` runs
     (or all ``planned``) have their time in ``times``, then :func:`chunk_size` of their
