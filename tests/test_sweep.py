@@ -858,6 +858,30 @@ def test_local_tasks_carry_chunks_of_runs_and_survive_a_dead_worker(tmp_path, fm
     same_table(tmp_path / "single", tmp_path / "chunks")
 
 
+def test_a_chunk_travels_as_one_pickle_that_dask_does_not_walk(tmp_path, fmu_path):
+    """A Dask task's chunk of overrides and its results are one pickle each: a worker
+    sends a result wrapped for serialization (as ``Worker.get_data`` does), and Dask then
+    sends a list item by item (a header, a pickle and a compression attempt for each
+    result); it also walks a task's arguments item by item looking for futures. The
+    results are execute()'s for each overrides, in order."""
+    from distributed.protocol import serialize, to_serialize
+
+    from quadcosim.cosim.sweep.worker import chunk_results, execute, execute_chunk, pack
+
+    sweep = load_spec(write_spec(tmp_path, SHORT))
+    context = {"base_text": sweep.base_text, "base_source": str(sweep.base_path),
+               "fmu": str(fmu_path)}
+    overrides = [r.overrides for r in sweep.runs[:3]]
+    data = execute_chunk(pack(overrides), context)
+    header, frames = serialize(to_serialize(data))
+    assert not header.get("is-collection") and len(frames) == 1
+    header, frames = serialize(to_serialize([execute(overrides[0], context)] * 3))
+    assert header.get("is-collection") and len(frames) == 3  # a list of results
+    results = chunk_results(data)
+    assert [r["metrics"] for r in results] == [execute(o, context)["metrics"]
+                                               for o in overrides]
+
+
 def test_the_chunk_size_follows_the_run_time():
     from quadcosim.cosim.sweep.backends import TASK_SECONDS, chunk_size
 

@@ -16,8 +16,10 @@ from .worker import (
     _error_metrics,
     _pool_execute_chunk,
     _pool_init,
+    chunk_results,
     execute,
     execute_chunk,
+    pack,
 )
 
 #: A worker process that dies while running a run: this many attempts, then an error row.
@@ -170,7 +172,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                 fut = client.submit(execute, chunk[0].overrides, ctx_future,
                                     key=f"quadcosim-run-{chunk[0].key}", pure=False)
             else:
-                fut = client.submit(execute_chunk, [r.overrides for r in chunk], ctx_future,
+                fut = client.submit(execute_chunk, pack([r.overrides for r in chunk]), ctx_future,
                                     key=f"quadcosim-runs-{chunk[0].key}-{len(chunk)}",
                                     pure=False)
             inflight[fut.key] = (fut, chunk)
@@ -199,7 +201,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                     raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
                         from None
                 fut.release()
-                results = result if len(chunk) > 1 else [result]
+                results = chunk_results(result) if len(chunk) > 1 else [result]
                 for run, res in zip(chunk, results, strict=True):
                     if res.get("wall_time") is not None:
                         times.append(res["wall_time"])
@@ -245,9 +247,9 @@ def _take_chunk(queue: list[Run], times: deque[float], slots: int, planned: int,
 
 
 #: A Dask task carries about this much work [s] once a run's time is known: a task costs
-#: the scheduler, the client and the worker some 9 to 15 ms of processor time together
-#: (see chunk_size), and Ctrl-C loses the runs of the tasks in flight (two per worker
-#: thread).
+#: the scheduler, the client and the worker some 11 ms of processor time together
+#: (bench/bench_dask_task.py; see chunk_size), and Ctrl-C loses the runs of the tasks in
+#: flight (two per worker thread).
 TASK_SECONDS = 1.0
 #: A local pool's task: less, so that Ctrl-C loses little (the runs of the chunks in
 #: flight) and the progress bar moves; enough that the pool's queues and pipes cost a
@@ -260,7 +262,7 @@ def chunk_size(run_seconds: float, remaining: int, slots: int,
     """Runs per task: about ``seconds`` of work; toward the end at most half the remaining
     runs per worker thread (each holds two tasks), so that the last tasks spread over the
     workers, but not less than an eighth of ``seconds`` of work, nor leaving less than
-    that behind: a task costs the scheduler, the client and the worker some 9 to 15 ms of
+    that behind: a task costs the scheduler, the client and the worker some 11 ms of
     processor time together on Dask (about as much as a run of the study), which a tail
     of one-run tasks would pay again and again. At least 1, at most ``remaining``."""
     by_time = int(seconds / max(run_seconds, 1e-6))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import pickle
 import signal
 import time
 from pathlib import Path
@@ -128,9 +129,25 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
             "cpu_time": time.thread_time() - c0, "pid": os.getpid()}
 
 
-def execute_chunk(chunk: list[tuple[str, ...]], context: dict) -> list[dict]:
-    """:func:`execute` for each overrides of a chunk, in order (one Dask task)."""
-    return [execute(overrides, context) for overrides in chunk]
+def execute_chunk(chunk: bytes, context: dict) -> bytes:
+    """:func:`execute` for each overrides of a chunk, in order (one Dask task). Both ways
+    one pickle (:func:`pack`): the chunk's overrides, and the list of their results. Dask
+    walks a task's arguments looking for futures, and sends a list item by item (a pickle,
+    a header and a compression attempt for each result): with lists, a chunk of 80 runs
+    cost the client and the worker some 5 ms of processor time more."""
+    results = [execute(overrides, context) for overrides in pickle.loads(chunk)]  # noqa: S301
+    return pack(results)
+
+
+def pack(obj) -> bytes:
+    """One pickle of a chunk's overrides or results (:func:`execute_chunk`)."""
+    return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def chunk_results(data: bytes) -> list[dict]:
+    """The results of :func:`execute_chunk`, from its pickle (the sweep's own workers',
+    which Dask would have unpickled as well)."""
+    return pickle.loads(data)  # noqa: S301
 
 
 class WorkerMismatch(RuntimeError):
