@@ -134,7 +134,8 @@ def execute_chunk(chunk: bytes, context: dict) -> bytes:
     one pickle (:func:`pack`): the chunk's overrides, and the list of their results. Dask
     walks a task's arguments looking for futures, and sends a list item by item (a pickle,
     a header and a compression attempt for each result): with lists, a chunk of 80 runs
-    cost the client and the worker some 5 ms of processor time more."""
+    cost the client and the worker some 5 ms of processor time more
+    (bench/bench_dask_task.py)."""
     results = [execute(overrides, context) for overrides in pickle.loads(chunk)]  # noqa: S301
     return pack(results)
 
