@@ -131,12 +131,25 @@ def _variables_c() -> str:
     return "\n".join(lines)
 
 
+def quoteattr(text: str) -> str:
+    """``text`` as a quoted XML attribute value, as ``xml.sax.saxutils.quoteattr`` writes
+    it: ``&``, ``<``, ``>``, newline, carriage return and tab escaped, in double quotes
+    unless the text holds a double and no single quote. The FMU's hash includes the
+    model description, made for every run that checks the cached FMU: importing
+    xml.sax.saxutils (it imports urllib.request: http, email, ssl) cost each such run 13
+    to 18 ms."""
+    for char, entity in (("&", "&amp;"), (">", "&gt;"), ("<", "&lt;"), ("\n", "&#10;"),
+                         ("\r", "&#13;"), ("\t", "&#9;")):
+        text = text.replace(char, entity)
+    if '"' not in text:
+        return f'"{text}"'
+    if "'" not in text:
+        return f"'{text}'"
+    return '"' + text.replace('"', "&quot;") + '"'
+
+
 def model_description(guid: str) -> str:
     """The ``modelDescription.xml`` for the given GUID."""
-    # here, not at the top: xml.sax.saxutils imports urllib.request (http, email, ssl),
-    # tens of milliseconds of every command's start
-    from xml.sax.saxutils import quoteattr
-
     reals, bools = V.REALS, V.BOOLEANS
     index = {v.name: i + 1 for i, v in enumerate(reals)}  # 1-based, in XML order
     index.update({v.name: len(reals) + i + 1 for i, v in enumerate(bools)})

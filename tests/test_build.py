@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from fmpy import read_model_description
 from fmpy.validation import validate_fmu
+from hypothesis import given
+from hypothesis import strategies as st
 
 from quadcosim.fmu import build
 from quadcosim.fmu.plant import Plant
@@ -78,6 +80,25 @@ def test_fmu_carries_its_sources_and_no_stale_binary(fmu_path):
               "fmi2Functions.h"):
         assert f"sources/{f}" in names
     assert "binaries/linux64/Quadrotor.so" in names or sys.platform != "linux"
+
+
+@given(st.text(alphabet=st.sampled_from("ab&<>\"'\n\r\t é")))
+def test_an_attribute_is_quoted_as_the_standard_library_quotes_it(text):
+    from xml.sax.saxutils import quoteattr
+
+    assert build.quoteattr(text) == quoteattr(text)
+
+
+def test_checking_the_cached_fmu_imports_no_xml_sax(fmu_path):
+    """Every run checks the cached FMU against the sources' hash, which includes the
+    model description: xml.sax.saxutils, which imports urllib.request (http, email,
+    ssl), cost each run 13 to 18 ms."""
+    code = ("import sys; from quadcosim.fmu.build import build_fmu; build_fmu(); "
+            "print(sorted(m for m in ('xml.sax', 'urllib.request', 'email', 'http') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr
 
 
 def test_cache_is_reused_and_keyed_by_sources(tmp_path, monkeypatch):
