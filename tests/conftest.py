@@ -52,6 +52,11 @@ def pytest_collection_modifyitems(config, items):
 #: the MAVProxy session (its module fixture) flies in real time and waits on MAVProxy's
 #: console with wall-clock timeouts of a few seconds.
 ALONE_WHOLE = ("test_mavproxy",)
+#: Modules that hold the shared run lock as a whole: their module fixture is a vehicle
+#: served in real time from the module's first test to its last, loading the cores between
+#: tests as during them, so that an ``alone`` test of the other worker waits for the
+#: module's end.
+SHARED_WHOLE = ("test_mavlink", "test_mavsdk")
 
 
 #: Whether this process holds the run lock now (a fixture set up inside a span that holds
@@ -107,11 +112,12 @@ def _workers_folder(tmp_path_factory):
 @pytest.fixture(scope="module", autouse=True)
 def _alone_whole_module(request, tmp_path_factory):
     folder = _workers_folder(tmp_path_factory)
-    if folder is None or request.module.__name__ not in ALONE_WHOLE:
+    name = request.module.__name__
+    if folder is None or name not in ALONE_WHOLE + SHARED_WHOLE:
         yield False
         return
-    with _run_lock(folder, exclusive=True):
-        yield True
+    with _run_lock(folder, exclusive=name in ALONE_WHOLE):
+        yield name in ALONE_WHOLE
 
 
 @pytest.fixture(autouse=True)

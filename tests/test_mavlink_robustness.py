@@ -233,6 +233,7 @@ def run_ok(v):
 
 # ---- fuzz -----------------------------------------------------------------------------
 
+@pytest.mark.alone  # its points' lateness is checked
 def test_fuzz_junk_is_counted_and_the_vehicle_keeps_serving(tmp_path):
     with served(tmp_path, max_seconds=40) as v:
         b = v.bridge
