@@ -30,10 +30,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from quadcosim.cosim.sweep.worker import METRICS, chunk_results, pack
+from bench_sweep import ADVISED
 
-ADVISED_ENV = {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False",
-               "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "1s"}
+from quadcosim.cosim.sweep.worker import METRICS, pack, unpack
+
+#: ADVISED as the scheduler's and the workers' environment (Dask reads DASK_A__B__C as
+#: the key a.b.c)
+ADVISED_ENV = {"DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value)
+               for key, value in ADVISED.items()}
 
 
 def _result() -> dict:
@@ -48,7 +52,7 @@ def as_lists(chunk: list, context: dict) -> list[dict]:
 
 
 def as_pickle(chunk: bytes, context: dict) -> bytes:
-    return pack([_result() for _ in chunk_results(chunk)])
+    return pack([_result() for _ in unpack(chunk)])
 
 
 def _overrides(i: int) -> tuple[str, ...]:
@@ -95,7 +99,7 @@ def one_way(client, ctx, way: str, tasks: int, runs: int, ps) -> list[float]:
 
     chunk = [_overrides(i) for i in range(runs)]
     fn, arg = (as_lists, chunk) if way == "lists" else (as_pickle, pack(chunk))
-    read = (lambda r: r) if way == "lists" else chunk_results
+    read = (lambda r: r) if way == "lists" else unpack
     pending = as_completed()
     n = 0
 

@@ -866,7 +866,7 @@ def test_a_chunk_travels_as_one_pickle_that_dask_does_not_walk(tmp_path, fmu_pat
     results are execute()'s for each overrides, in order."""
     from distributed.protocol import serialize, to_serialize
 
-    from quadcosim.cosim.sweep.worker import chunk_results, execute, execute_chunk, pack
+    from quadcosim.cosim.sweep.worker import execute, execute_chunk, pack, unpack
 
     sweep = load_spec(write_spec(tmp_path, SHORT))
     context = {"base_text": sweep.base_text, "base_source": str(sweep.base_path),
@@ -877,7 +877,7 @@ def test_a_chunk_travels_as_one_pickle_that_dask_does_not_walk(tmp_path, fmu_pat
     assert not header.get("is-collection") and len(frames) == 1
     header, frames = serialize(to_serialize([execute(overrides[0], context)] * 3))
     assert header.get("is-collection") and len(frames) == 3  # a list of results
-    results = chunk_results(data)
+    results = unpack(data)
     assert [r["metrics"] for r in results] == [execute(o, context)["metrics"]
                                                for o in overrides]
 

@@ -16,10 +16,10 @@ from .worker import (
     _error_metrics,
     _pool_execute_chunk,
     _pool_init,
-    chunk_results,
     execute,
     execute_chunk,
     pack,
+    unpack,
 )
 
 #: A worker process that dies while running a run: this many attempts, then an error row.
@@ -201,7 +201,7 @@ def _run_dask(runs: list[Run], context: dict, address: str, done: Done,
                     raise SpecError([f"--scheduler {address}: {type(e).__name__}: {e}"]) \
                         from None
                 fut.release()
-                results = chunk_results(result) if len(chunk) > 1 else [result]
+                results = unpack(result) if len(chunk) > 1 else [result]
                 for run, res in zip(chunk, results, strict=True):
                     if res.get("wall_time") is not None:
                         times.append(res["wall_time"])

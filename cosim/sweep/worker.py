@@ -131,13 +131,12 @@ def execute(overrides: list[str] | tuple[str, ...], context: dict) -> dict:
 
 def execute_chunk(chunk: bytes, context: dict) -> bytes:
     """:func:`execute` for each overrides of a chunk, in order (one Dask task). Both ways
-    one pickle (:func:`pack`): the chunk's overrides, and the list of their results. Dask
-    walks a task's arguments looking for futures, and sends a list item by item (a pickle,
-    a header and a compression attempt for each result): with lists, a chunk of 80 runs
-    cost the client and the worker some 5 ms of processor time more
-    (bench/bench_dask_task.py)."""
-    results = [execute(overrides, context) for overrides in pickle.loads(chunk)]  # noqa: S301
-    return pack(results)
+    one pickle (:func:`pack`, :func:`unpack`): the chunk's overrides, and the list of
+    their results. Dask walks a task's arguments looking for futures, and sends a list
+    item by item (a pickle, a header and a compression attempt for each result): with
+    lists, a chunk of 80 runs cost the client and the worker some 5 ms of processor time
+    more (bench/bench_dask_task.py)."""
+    return pack([execute(overrides, context) for overrides in unpack(chunk)])
 
 
 def pack(obj) -> bytes:
@@ -145,9 +144,9 @@ def pack(obj) -> bytes:
     return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
 
 
-def chunk_results(data: bytes) -> list[dict]:
-    """The results of :func:`execute_chunk`, from its pickle (the sweep's own workers',
-    which Dask would have unpickled as well)."""
+def unpack(data: bytes):
+    """What :func:`pack` packed: from the sweep's own client and workers, whose messages
+    Dask unpickles as well."""
     return pickle.loads(data)  # noqa: S301
 
 
