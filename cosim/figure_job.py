@@ -351,13 +351,26 @@ def _lean_matplotlib() -> None:
 
 
 def _child() -> int:
-    """Draw each job read from stdin, answering one line per job; 0 if every job drew."""
+    """Draw each job read from stdin, answering one line per job; 0 if every job drew.
+
+    The garbage collector is off while the child imports (matplotlib makes some hundred
+    thousand objects that live as long as the process, and each collection meanwhile
+    walks them again: 20-25 ms of a 160 ms import), then on, with those objects frozen
+    (:func:`gc.freeze`): no collection walks them, so the process that draws fig5, a fork
+    of this one, does not copy the pages they live on either (a collection in a fork
+    writes to every object it walks: that cost fig. 4 about 25 ms when it was drawn in a
+    fork). Objects made from here on, a run's figures, are collected as usual."""
+    import gc
+
+    gc.disable()
     import numpy as np
 
     _lean_matplotlib()
     from . import plots
 
     plots.preload()
+    gc.freeze()
+    gc.enable()
     inp = sys.stdin.buffer
     code = 0
     while True:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import re
@@ -215,6 +216,36 @@ class _StopOnSignals:
         self.master = None  # from here a signal is only noted: the files are being written
 
 
+class _CollectFromStart:
+    """An observer: the garbage collector, off since the command started (:func:`main`),
+    on again at the run's start, once the objects made until then are frozen
+    (:func:`gc.freeze`). Those (the modules of numpy, pydantic, fmpy and the project, the
+    scenario, the units) live as long as the process, and a collection during the
+    start-up walks them again each time: about 30 ms of the 250 ms of processor time of
+    ``quadcosim run`` on the hover scenario, measured. Frozen, no later collection walks
+    them; what the run makes is collected as usual."""
+
+    def on_start(self, master) -> None:
+        _collect_from_here()
+
+    def on_step(self, master, k, t) -> None: ...
+
+    def on_stop(self, master, result) -> None: ...
+
+
+#: main() turned the garbage collector off (and _collect_from_here has not turned it on)
+_collector_off = False
+
+
+def _collect_from_here() -> None:
+    """The collector on, with everything alive frozen, if :func:`main` turned it off."""
+    global _collector_off
+    if _collector_off:
+        _collector_off = False
+        gc.freeze()
+        gc.enable()
+
+
 class _Signalled(BaseException):
     """A stop signal outside a run's own handling (set-up, FMU build)."""
 
@@ -290,6 +321,7 @@ def _run_ssp(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     out = args.out or f"results/{Path(args.scenario).stem}"
+    _collect_from_here()  # (run_ssp takes no observers)
     try:
         result, _summary, _data, files = run_ssp(
             args.scenario, out, stop_time=args.stop_time, realtime=args.realtime,
@@ -394,7 +426,8 @@ def _run_scenario(args: argparse.Namespace, figures) -> int:
         with _StopOnSignals() as stop:
             output = run_scenario(scenario, out, realtime=realtime,
                                   progress=False if args.no_progress else None,
-                                  figures=figures, observers=[stop, *observers])
+                                  figures=figures,
+                                  observers=[_CollectFromStart(), stop, *observers])
     except OSError as e:
         print(f"quadcosim: {_os_error(e, args.mavlink or [], bridge and len(bridge.links))}",
               file=sys.stderr)
@@ -497,7 +530,7 @@ def _verify(args: argparse.Namespace) -> int:
             out = Path(args.out) / s.name if args.out else None
             output = run_scenario(s, out, progress=False,
                                   figures=figures if figures is not None else False,
-                                  wait_figures=False)
+                                  observers=[_CollectFromStart()], wait_figures=False)
             times[s.name] = output.result.wall_time
             found = evaluate(s, output.summary)
             checks += found
@@ -780,6 +813,7 @@ def _only_thread() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """The command: its exit status (argparse's errors exit 2 by SystemExit)."""
+    global _collector_off
     args = build_parser().parse_args(argv)
     runs_here = argv is None and args.func in (_run, _verify)
     if runs_here:
@@ -787,6 +821,9 @@ def main(argv: list[str] | None = None) -> int:
         # numpy starts 40-50 ms faster, and the figure process is forked from a process
         # without BLAS threads), unless the environment says otherwise
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        # and no garbage collection until the run starts (_CollectFromStart)
+        _collector_off = True
+        gc.disable()
     # until a run installs its own handling (which stops it at a communication point),
     # SIGTERM ends the command as Ctrl-C does, with a message (a sweep has its own)
     old = None

@@ -465,6 +465,55 @@ def test_a_forked_figure_process_ends_when_its_parent_dies(data, tmp_path):
     assert not (tmp_path / "fork").exists()  # and it drew nothing
 
 
+GC_PROBE = """
+import gc, json, sys, numpy as np
+from pathlib import Path
+from quadcosim.cosim import figure_job, plots
+log = open(sys.argv[3], "a")
+def note(what):  # the collector's state where it is called, in the process calling it
+    log.write(json.dumps([what, gc.isenabled(), gc.get_freeze_count()]) + "\\n")
+    log.flush()
+def wrap(name):
+    inner = getattr(plots, name)
+    def probe(*a, **k):
+        note(name)
+        return inner(*a, **k)
+    setattr(plots, name, probe)
+for name in ("preload", "figure4", "figure5"):
+    wrap(name)
+d = dict(np.load(sys.argv[1]))
+with figure_job.FigureJob.start(fork=True) as job:
+    assert isinstance(job.proc, figure_job._Forked), job.proc
+    job.submit(d, Path(sys.argv[2]), title="hover")
+    print(job.wait())
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the fork is Linux only")
+def test_the_figure_process_imports_without_collecting_then_collects_only_what_it_makes(
+        data, tmp_path):
+    """The collector is off while the figure process imports matplotlib, and on while it
+    draws, with the objects of the imports frozen (``gc.get_freeze_count``, matplotlib's
+    are many thousands), in the process that draws fig4 and in its fork that draws fig5.
+    Fails if the child never turns the collector on (a process drawing many runs in turn
+    would keep every cycle), or turns it on without freezing (each collection would walk,
+    and in the fork copy, the pages of every matplotlib object)."""
+    np.savez(tmp_path / "d.npz", **data)
+    log = tmp_path / "gc.jsonl"
+    proc = subprocess.run([sys.executable, "-c", GC_PROBE, str(tmp_path / "d.npz"),
+                           str(tmp_path / "fork"), str(log)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    seen = {what: (enabled, frozen) for what, enabled, frozen in
+            map(json.loads, log.read_text().splitlines())}
+    assert set(seen) == {"preload", "figure4", "figure5"}
+    assert seen["preload"][0] is False  # (called after matplotlib's import: still off)
+    for which in ("figure4", "figure5"):
+        enabled, frozen = seen[which]
+        assert enabled and frozen > 10_000, (which, enabled, frozen)
+    assert (tmp_path / "fork" / "fig5.png").read_bytes()[:8] == PNG_MAGIC
+
+
 def test_one_figure_process_draws_several_runs_in_turn(data, tmp_path):
     """Runs sent one after the other to one job: each run's PNGs in its folder, byte for
     byte those drawn in this process; a run whose figure cannot be written is reported

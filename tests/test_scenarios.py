@@ -349,6 +349,46 @@ def test_run_writes_csv_summary_and_figures(tmp_path, fmu_path):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
 
 
+GC_PROBE = """
+import gc, json, sys
+from quadcosim.cosim import run, scenario
+import quadcosim.cli
+log = open(sys.argv[1], "a")
+def probe(module, name):
+    inner = getattr(module, name)
+    def noted(*a, **k):  # the collector's state when the command calls it
+        log.write(json.dumps([name, gc.isenabled(), gc.get_freeze_count()]) + "\\n")
+        log.flush()
+        return inner(*a, **k)
+    setattr(module, name, noted)
+probe(scenario, "load")  # the start-up
+probe(run, "summarize")  # after the run
+sys.argv = ["quadcosim", *sys.argv[2:]]
+quadcosim.cli.main()
+"""
+
+
+@pytest.mark.parametrize("command", ["run", "verify"])
+def test_the_command_collects_garbage_from_the_runs_start_on(tmp_path, fmu_path, command):
+    """``quadcosim run`` and ``verify`` start with the garbage collector off (the imports
+    and the scenario's set-up make objects that live as long as the process) and turn it
+    on when the run starts, with what the start-up made frozen. Fails if the collector
+    stays off through a run (a long real-time run would keep every cycle it makes), or is
+    turned on without the freeze (every collection would walk the start-up's objects)."""
+    log = tmp_path / "gc.jsonl"
+    args = [command, str(SCENARIOS / "hover.toml"), "--out", str(tmp_path / "o")]
+    if command == "run":
+        args += ["--stop-time", "1", "--no-figures"]
+    proc = subprocess.run([sys.executable, "-c", GC_PROBE, str(log), *args],
+                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    seen = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [name for name, _, _ in seen] == ["load", "summarize"]
+    (_, on_at_load, _), (_, on_after, frozen) = seen
+    assert on_at_load is False
+    assert on_after is True and frozen > 10_000, seen
+
+
 def test_set_and_stop_time_change_the_run(tmp_path, fmu_path):
     base, changed = tmp_path / "base", tmp_path / "changed"
     runs = [cli("run", SCENARIOS / "hover.toml", "--stop-time", "2", "--no-figures",
