@@ -353,8 +353,8 @@ def _lean_matplotlib() -> None:
 def _child() -> int:
     """Draw each job read from stdin, answering one line per job; 0 if every job drew.
 
-    The garbage collector is off while the child imports (matplotlib makes some hundred
-    thousand objects that live as long as the process, and each collection meanwhile
+    The garbage collector is off while the child imports (matplotlib and numpy make some
+    105,000 objects that live as long as the process, and each collection meanwhile
     walks them again: 20-25 ms of a 160 ms import), then on, with those objects frozen
     (:func:`gc.freeze`): no collection walks them, so the process that draws fig5, a fork
     of this one, does not copy the pages they live on either (a collection in a fork
