@@ -514,6 +514,9 @@ class Expect(_Strict):
         = None
 
 
+#: what makes a vehicle fly a scenario (Scenario.has_vehicle), in its messages
+_VEHICLE_MAKERS = "script command, [mission], [fence], [rally] or [params]"
+
 _UNSAFE_NAME = re.compile(r"[\x00-\x1f\x7f/\\]")
 
 
@@ -591,7 +594,7 @@ class Scenario(_Strict):
     @property
     def has_vehicle(self) -> bool:
         """Whether a vehicle unit flies the scenario: it has a [mission], [fence], [rally],
-        [params] or a script command."""
+        [params] or a script command (_VEHICLE_MAKERS)."""
         return self.mission is not None or self.fence is not None or \
             self.rally is not None or bool(self.params) or \
             any(ev.command is not None for ev in self.script)
@@ -601,17 +604,16 @@ class Scenario(_Strict):
         without one), as (key, message)."""
         e = self.expect
         if not self.has_vehicle:
+            none = f"there is no vehicle (no {_VEHICLE_MAKERS})"
             if e is not None and e.home_within is not None:
-                return [("expect.home_within", "there is no vehicle (no commands, [mission] "
-                         "or [params]) to land")]
+                return [("expect.home_within", f"{none} to land")]
             if e is not None and e.fence_action is not None:
-                return [("expect.fence_action", "there is no vehicle (no commands, [fence] "
-                         "or [params]) to breach a fence")]
+                return [("expect.fence_action", f"{none} to breach a fence")]
             return []
         out = []
         if self.reference.trajectory is not None:
             out.append(("reference.trajectory", "the vehicle flies this scenario (it has "
-                        "commands, a [mission] or [params]): give the path as a [mission]"))
+                        f"a {_VEHICLE_MAKERS}): give the path as a [mission]"))
         e = self.expect
         if e is not None and self.mission is None:
             for key in ("mission_reached", "mission_within"):

@@ -1116,6 +1116,38 @@ def test_bad_params_and_criteria_are_one_line_and_exit_2(body, message, tmp_path
     _one_line_exit_2(body + "\n", message, tmp_path)
 
 
+# each thing that makes a vehicle fly a scenario, as a scenario's text, and as the
+# messages name it
+VEHICLE_MAKERS = {
+    "script command": '[[script]]\ntime = 1.0\ncommand = "arm"\n',
+    "[mission]": "[mission]\nitems = [{ x = 1.0, y = 0.5, z = 1.0 }]\n",
+    "[fence]": "[fence]\ncircles = [{ x = 0, y = 0, radius = 5 }]\n",
+    "[rally]": "[rally]\npoints = [{ x = 1.0, y = 0.0, z = 0.0 }]\n",
+    "[params]": "[params]\nNAV_RCL_ACT = 2\n",
+}
+
+
+def test_the_vehicle_messages_name_everything_that_makes_a_vehicle():
+    """Each of the five makes a vehicle fly the scenario on its own (so that a
+    [reference.trajectory] beside it is refused), and the messages of a scenario without
+    a vehicle, and of one with, name all five. Fails with the wordings of before, which
+    named two or three of them, each message others."""
+    base = loads('name = "m"\n', "m.toml")
+    assert not base.has_vehicle
+    for name, text in VEHICLE_MAKERS.items():
+        assert loads(f'name = "m"\n{text}', "m.toml").has_vehicle, name
+        with pytest.raises(ScenarioError) as e:
+            loads(f'name = "m"\n{text}[reference.trajectory]\ntype = "hold"\n', "m.toml")
+        assert "key 'reference.trajectory'" in e.value.lines[0]
+        messages = [e.value.lines[0]]
+        for expect in ("home_within = 0.1", 'fence_action = "hold"'):
+            with pytest.raises(ScenarioError) as e:
+                loads(f'name = "m"\n[expect]\n{expect}\n', "m.toml")
+            messages.append(e.value.lines[0])
+        for m in messages:
+            assert name in m, (name, m)
+
+
 def _one_line_exit_2(text: str, message: str, tmp_path: Path) -> None:
     path = tmp_path / "s.toml"
     path.write_text(text)
