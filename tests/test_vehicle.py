@@ -757,6 +757,21 @@ fence_action = "{expected}"
     assert check.passed is ok, check
 
 
+def test_the_fence_action_criterion_takes_every_action_the_vehicle_reports():
+    """[expect] fence_action's values are "no breach" and the names of GF_ACTION's
+    actions, as the vehicle's report writes them (vehicle.FENCE_ACTIONS): the scenario's
+    list is written out for its schema and messages, and fails this when an action is
+    added to one and not the other."""
+    import typing
+
+    from quadcosim.cosim.vehicle import FENCE_ACTIONS
+
+    annotation = Expect.model_fields["fence_action"].annotation
+    (literal,) = [a for a in typing.get_args(annotation) if a is not type(None)]
+    assert typing.get_origin(literal) is typing.Literal
+    assert list(typing.get_args(literal)) == ["no breach", *FENCE_ACTIONS.values()]
+
+
 def test_the_fence_is_inside_every_inclusion_zone_and_outside_every_exclusion_zone():
     # an L-shaped (concave) polygon: the unit square less its top-right quarter
     ell = FenceZone(True, ((0, 0), (1, 0), (1, 0.5), (0.5, 0.5), (0.5, 1), (0, 1)))
