@@ -242,13 +242,19 @@ def plan(b, kind: int):
     return getattr(v, {MISSION: "mission", FENCE: "fence", RALLY: "rally"}[kind])
 
 
+def _global_xy(b, x: float, y: float, z: float) -> tuple[int, int]:
+    """A point of the paper's frame [m] (from home) as an item's x and y: latitude and
+    longitude in degE7."""
+    lat, lon, _ = frames.global_from_ned(b.home, *frames.ned_from_paper(x, y, z))
+    return frames.degE7(lat), frames.degE7(lon)
+
+
 def _global_item(b, command: int, frame: int, position, param1: float = 0.0,
                  kind: int = FENCE) -> dict:
     x, y, z = position
-    lat, lon, _ = frames.global_from_ned(b.home, *frames.ned_from_paper(x, y, z))
+    lat, lon = _global_xy(b, x, y, z)
     return dict(frame=frame, command=command, current=0, autocontinue=1, param1=param1,
-                param2=0.0, param3=0.0, param4=0.0, x=frames.degE7(lat), y=frames.degE7(lon),
-                z=z, mission_type=kind)
+                param2=0.0, param3=0.0, param4=0.0, x=lat, y=lon, z=z, mission_type=kind)
 
 
 def _fence_items(b, fence: Fence) -> list[dict]:
@@ -303,16 +309,15 @@ def _items(b, kind: int, current) -> list[dict]:
                             param2=it.speed or -1.0, param3=-1.0, param4=0.0, x=0, y=0,
                             z=0.0, mission_type=0))
             continue
-        n, e, d = frames.ned_from_paper(it.x or 0.0, it.y or 0.0, it.z)
-        lat, lon, _ = frames.global_from_ned(b.home, n, e, d)
+        lat, lon = _global_xy(b, it.x or 0.0, it.y or 0.0, it.z)
         cmd = {ItemKind.WAYPOINT: C.MAV_CMD_NAV_WAYPOINT, ItemKind.TAKEOFF:
                C.MAV_CMD_NAV_TAKEOFF, ItemKind.LAND: C.MAV_CMD_NAV_LAND}[it.kind]
         yaw = math.nan if it.yaw is None else math.degrees(-it.yaw)  # NED yaw, degrees
         out.append(dict(frame=C.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command=cmd, current=0,
                         autocontinue=1, param1=it.loiter,
                         param2=it.acceptance_radius or 0.0, param3=0.0, param4=yaw,
-                        x=0 if it.x is None else frames.degE7(lat),
-                        y=0 if it.y is None else frames.degE7(lon), z=it.z, mission_type=0))
+                        x=0 if it.x is None else lat, y=0 if it.y is None else lon, z=it.z,
+                        mission_type=0))
     return out
 
 
