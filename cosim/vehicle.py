@@ -259,6 +259,12 @@ class Fence:
         return None
 
 
+def rally_points(points) -> list[tuple[float, ...]]:
+    """Rally points as tuples of floats (TypeError or ValueError where a coordinate is not
+    a number); :func:`rally_problem` then says whether the vehicle takes them."""
+    return [tuple(float(c) for c in p) for p in points]
+
+
 def rally_problem(points) -> str | None:
     """Why the vehicle would refuse rally points ((x, y, z) [m]), or None."""
     for i, p in enumerate(points):
@@ -350,7 +356,7 @@ class VehicleUnit:
             if why:
                 raise ValueError(f"mission item {i}: {why}")
         self._initial_fence = fence
-        self._initial_rally = [tuple(float(c) for c in p) for p in rally]
+        self._initial_rally = rally_points(rally)
         why = fence.problem() or rally_problem(self._initial_rally)
         if why:
             raise ValueError(why)
@@ -808,7 +814,7 @@ class VehicleUnit:
 
     def _cmd_set_rally(self, points: Iterable[tuple[float, float, float]]) -> CommandResult:
         try:
-            points = [tuple(float(c) for c in p) for p in points]
+            points = rally_points(points)
         except (TypeError, ValueError):
             return denied("Rally points rejected: not numbers")
         why = rally_problem(points)
