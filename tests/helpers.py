@@ -1,6 +1,6 @@
 """Independent expectations for the tests: the rotation convention written from its
-definition, J(eta) of (14) from it, a runner for the FMU, and the ground stations'
-flat-earth conversions around home."""
+definition, J(eta) of (14) from it, a runner for the FMU, the ground stations'
+flat-earth conversions around home, and a probe of the garbage collector's state."""
 
 from __future__ import annotations
 
@@ -157,3 +157,19 @@ def lat_lon(home, north: float, east: float) -> tuple[float, float]:
     inverse."""
     return (home[0] + math.degrees(north / EARTH_RADIUS),
             home[1] + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(home[0])))))
+
+
+#: The start of a ``python -c`` script: ``probe(module, name)`` wraps ``module.name`` so
+#: that each call first writes a JSON line [name, gc.isenabled(), gc.get_freeze_count()]
+#: to the file named by the script's first argument, from the process making the call.
+GC_PROBE = """
+import gc, json, sys
+log = open(sys.argv[1], "a")
+def probe(module, name):
+    inner = getattr(module, name)
+    def noted(*a, **k):
+        log.write(json.dumps([name, gc.isenabled(), gc.get_freeze_count()]) + "\\n")
+        log.flush()
+        return inner(*a, **k)
+    setattr(module, name, noted)
+"""

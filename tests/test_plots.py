@@ -17,7 +17,7 @@ pytest.importorskip("matplotlib")
 
 from quadcosim.cosim import plots  # noqa: E402
 
-from helpers import start_run  # noqa: E402
+from helpers import GC_PROBE, start_run  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 T = 1.0 / 14.0
@@ -465,26 +465,16 @@ def test_a_forked_figure_process_ends_when_its_parent_dies(data, tmp_path):
     assert not (tmp_path / "fork").exists()  # and it drew nothing
 
 
-GC_PROBE = """
-import gc, json, sys, numpy as np
+FIGURE_GC_PROBE = GC_PROBE + """
+import numpy as np
 from pathlib import Path
 from quadcosim.cosim import figure_job, plots
-log = open(sys.argv[3], "a")
-def note(what):  # the collector's state where it is called, in the process calling it
-    log.write(json.dumps([what, gc.isenabled(), gc.get_freeze_count()]) + "\\n")
-    log.flush()
-def wrap(name):
-    inner = getattr(plots, name)
-    def probe(*a, **k):
-        note(name)
-        return inner(*a, **k)
-    setattr(plots, name, probe)
 for name in ("preload", "figure4", "figure5"):
-    wrap(name)
-d = dict(np.load(sys.argv[1]))
+    probe(plots, name)
+d = dict(np.load(sys.argv[2]))
 with figure_job.FigureJob.start(fork=True) as job:
     assert isinstance(job.proc, figure_job._Forked), job.proc
-    job.submit(d, Path(sys.argv[2]), title="hover")
+    job.submit(d, Path(sys.argv[3]), title="hover")
     print(job.wait())
 """
 
@@ -500,9 +490,9 @@ def test_the_figure_process_imports_without_collecting_then_collects_only_what_i
     and in the fork copy, the pages of every matplotlib object)."""
     np.savez(tmp_path / "d.npz", **data)
     log = tmp_path / "gc.jsonl"
-    proc = subprocess.run([sys.executable, "-c", GC_PROBE, str(tmp_path / "d.npz"),
-                           str(tmp_path / "fork"), str(log)], capture_output=True, text=True,
-                          timeout=120)
+    proc = subprocess.run([sys.executable, "-c", FIGURE_GC_PROBE, str(log),
+                           str(tmp_path / "d.npz"), str(tmp_path / "fork")],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     seen = {what: (enabled, frozen) for what, enabled, frozen in
             map(json.loads, log.read_text().splitlines())}

@@ -23,7 +23,7 @@ from quadcosim.cosim.scenario import ScenarioError, load, parse_assignment
 from quadcosim.cosim.sweep import is_sweep_spec
 from quadcosim.cosim.verify import evaluate
 
-from helpers import cli_here
+from helpers import GC_PROBE, cli_here
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
@@ -349,18 +349,9 @@ def test_run_writes_csv_summary_and_figures(tmp_path, fmu_path):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
 
 
-GC_PROBE = """
-import gc, json, sys
+COMMAND_GC_PROBE = GC_PROBE + """
 from quadcosim.cosim import run, scenario
 import quadcosim.cli
-log = open(sys.argv[1], "a")
-def probe(module, name):
-    inner = getattr(module, name)
-    def noted(*a, **k):  # the collector's state when the command calls it
-        log.write(json.dumps([name, gc.isenabled(), gc.get_freeze_count()]) + "\\n")
-        log.flush()
-        return inner(*a, **k)
-    setattr(module, name, noted)
 probe(scenario, "load")  # the start-up
 probe(run, "summarize")  # after the run
 sys.argv = ["quadcosim", *sys.argv[2:]]
@@ -379,7 +370,7 @@ def test_the_command_collects_garbage_from_the_runs_start_on(tmp_path, fmu_path,
     args = [command, str(SCENARIOS / "hover.toml"), "--out", str(tmp_path / "o")]
     if command == "run":
         args += ["--stop-time", "1", "--no-figures"]
-    proc = subprocess.run([sys.executable, "-c", GC_PROBE, str(log), *args],
+    proc = subprocess.run([sys.executable, "-c", COMMAND_GC_PROBE, str(log), *args],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     seen = [json.loads(line) for line in log.read_text().splitlines()]

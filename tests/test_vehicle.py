@@ -1147,19 +1147,18 @@ def test_the_vehicle_messages_name_everything_that_makes_a_vehicle():
     [reference.trajectory] beside it is refused), and the messages of a scenario without
     a vehicle, and of one with, name all five. Fails with the wordings of before, which
     named two or three of them, each message others."""
-    base = loads('name = "m"\n', "m.toml")
-    assert not base.has_vehicle
+    assert not loads('name = "m"\n', "m.toml").has_vehicle
+    no_vehicle = []  # the messages of the criteria that need one
+    for expect in ("home_within = 0.1", 'fence_action = "hold"'):
+        with pytest.raises(ScenarioError) as e:
+            loads(f'name = "m"\n[expect]\n{expect}\n', "m.toml")
+        no_vehicle.append(e.value.lines[0])
     for name, text in VEHICLE_MAKERS.items():
         assert loads(f'name = "m"\n{text}', "m.toml").has_vehicle, name
         with pytest.raises(ScenarioError) as e:
             loads(f'name = "m"\n{text}[reference.trajectory]\ntype = "hold"\n', "m.toml")
         assert "key 'reference.trajectory'" in e.value.lines[0]
-        messages = [e.value.lines[0]]
-        for expect in ("home_within = 0.1", 'fence_action = "hold"'):
-            with pytest.raises(ScenarioError) as e:
-                loads(f'name = "m"\n[expect]\n{expect}\n', "m.toml")
-            messages.append(e.value.lines[0])
-        for m in messages:
+        for m in [e.value.lines[0], *no_vehicle]:
             assert name in m, (name, m)
 
 
